@@ -1,3 +1,42 @@
-"""Constitutive models of dense granular flow (Weinhart et al. 2013). Work in progress: see issue 2."""
+"""Constitutive models of dense granular chute flow (Weinhart et al. 2013).
 
-__all__: list[str] = []
+- ``rheology.tensors``: objective decomposition of symmetric tensors (Sec. IV, Eqs 17–31, 39).
+- ``MuIRheology``: the isotropic, collinear μ(I) rheology (Eq 41).
+- ``AnisotropicRheology``: the anisotropic, non-collinear model (Eqs 40–44).
+- ``Rheology``: the runtime-checkable Protocol both implement (see docs/architecture.md).
+"""
+
+from .anisotropic import AnisotropicCoefficients, AnisotropicRheology
+from .base import CoefficientsMixin, Rheology
+from .errors import NoSteadyFlowError
+from .mu_i import MuICoefficients, MuIRheology
+from .tensors import (
+    TensorDescriptors,
+    VelocityGradientParts,
+    decompose,
+    decompose_velocity_gradient,
+    reconstruct,
+    rotation_y,
+    simple_shear_strain_rate,
+    unit_deviator,
+)
+
+__all__ = [
+    "AnisotropicCoefficients",
+    "AnisotropicRheology",
+    "CoefficientsMixin",
+    "MuICoefficients",
+    "MuIRheology",
+    "NoSteadyFlowError",
+    "Rheology",
+    "TensorDescriptors",
+    "VelocityGradientParts",
+    "decompose",
+    "decompose_velocity_gradient",
+    "reconstruct",
+    "rotation_y",
+    "simple_shear_strain_rate",
+    "unit_deviator",
+]
+
+# Further modules (rheology.profiles, rheology.calibration) append their exports below.

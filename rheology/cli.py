@@ -1,9 +1,188 @@
-"""Sub-commands of ``chute`` (see ``solver/cli.py``). Filled in by the issue that owns them."""
+"""Sub-commands of ``chute`` owned by ``rheology`` (see ``solver/cli.py``).
+
+``chute model``: the predictions of the anisotropic model (Eqs 40–44) beside μ(I) (Eq 41)
+for steady uniform flow at inclination θ, where μ = tan θ. (``chute calibrate`` is added
+here by the calibration issue.)
+"""
 
 from __future__ import annotations
 
-__all__ = ["register"]
+import json
+import math
+
+__all__ = ["register", "model_predictions", "run_model", "run_calibrate"]
 
 
 def register(subparsers) -> None:
-    """Add this module's sub-commands to the ``chute`` parser (none yet)."""
+    """Add this module's sub-commands to the ``chute`` parser."""
+    parser = subparsers.add_parser(
+        "model",
+        help="predictions of the anisotropic rheology and of mu(I) at an inclination",
+        description=(
+            "Steady uniform chute flow at inclination theta has friction mu = tan(theta). "
+            "Prints the inertial number and the objective and Cartesian stress descriptors "
+            "of the anisotropic model (Weinhart et al. 2013, Eqs 40-44) beside mu(I) (Eq 41)."
+        ),
+    )
+    parser.add_argument("--theta-deg", type=float, required=True, help="inclination in degrees")
+    parser.add_argument(
+        "--sigma-zz", type=float, default=1.0, help="normal stress sigma_zz (default 1.0)"
+    )
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.set_defaults(handler=run_model)
+    _register_calibrate(subparsers)
+
+
+def model_predictions(theta_deg: float, sigma_zz: float = 1.0) -> dict:
+    """Predictions of both models at θ (degrees) and σ_zz, as a JSON-ready dict.
+
+    Raises
+    ------
+    ValueError
+        θ not in (0, 90), σ_zz not finite and > 0, or θ below the arrest angle of a model.
+    NoSteadyFlowError
+        θ at or above a model's maximum steady angle.
+    """
+    import numpy as np
+
+    from .anisotropic import AnisotropicRheology
+    from .mu_i import MuIRheology
+
+    if not (math.isfinite(theta_deg) and 0.0 < theta_deg < 90.0):
+        raise ValueError(f"--theta-deg must lie in (0, 90), got {theta_deg!r}")
+    if not (math.isfinite(sigma_zz) and sigma_zz > 0.0):
+        raise ValueError(f"--sigma-zz must be finite and > 0, got {sigma_zz!r}")
+    mu = math.tan(math.radians(theta_deg))
+    out = {"theta_deg": theta_deg, "mu": mu, "sigma_zz": sigma_zz}
+    for key, model in (("anisotropic", AnisotropicRheology()), ("mu_i", MuIRheology())):
+        mu_arrest, mu_max = model.friction_bounds
+        if mu <= mu_arrest:
+            raise ValueError(
+                f"theta = {theta_deg:g} deg is at or below the arrest angle of the {model.name} "
+                f"rheology ({math.degrees(math.atan(mu_arrest)):.4f} deg): the material does "
+                f"not flow; steady flow needs {math.degrees(math.atan(mu_arrest)):.4f} deg < "
+                f"theta < {math.degrees(math.atan(mu_max)):.4f} deg"
+            )
+        I = float(model.inertial_number(mu))  # raises NoSteadyFlowError above mu_max
+        N1, N2 = model.normal_stress_differences(I)
+        stress = model.stress(I, sigma_zz)
+        entry = {
+            "inertial_number": I,
+            "friction": float(model.friction(I)),
+            "pressure": float(model.pressure(sigma_zz)),
+            "K": float(model.stress_ratio_xx(I)),
+            "K_y": float(model.stress_ratio_yy(I)),
+            "N1": float(N1),
+            "N2": float(N2),
+            "stress": np.asarray(stress).tolist(),
+            "steady_theta_range_deg": [math.degrees(math.atan(b)) for b in (mu_arrest, mu_max)],
+        }
+        if key == "anisotropic":
+            lag = float(model.lag_angle(I))
+            entry.update(
+                deviatoric_ratio=float(model.deviatoric_ratio(I)),
+                eigenvalue_ratio=float(model.eigenvalue_ratio(I)),
+                lag_angle_rad=lag,
+                lag_angle_deg=math.degrees(lag),
+                beta_p=model.coefficients.beta_p,
+            )
+        out[key] = entry
+    return out
+
+
+def _format_table(result: dict) -> str:
+    a, m = result["anisotropic"], result["mu_i"]
+    rows = [
+        ("I (inertial number)", a["inertial_number"], m["inertial_number"]),
+        ("s_D* (Eq 40d)", a["deviatoric_ratio"], None),
+        ("Lambda12 (Eq 40c)", a["eigenvalue_ratio"], None),
+        ("Delta phi [deg] (Eq 40b)", a["lag_angle_deg"], None),
+        ("Delta phi [rad]", a["lag_angle_rad"], None),
+        ("beta_p = sigma_zz/p", a["beta_p"], 1.0),
+        ("p", a["pressure"], m["pressure"]),
+        ("mu = -sigma_xz/sigma_zz", a["friction"], m["friction"]),
+        ("K = sigma_xx/sigma_zz", a["K"], m["K"]),
+        ("K_y = sigma_yy/sigma_zz", a["K_y"], m["K_y"]),
+        ("N1 = (sigma_xx-sigma_zz)/p", a["N1"], m["N1"]),
+        ("N2 = (sigma_zz-sigma_yy)/p", a["N2"], m["N2"]),
+    ]
+    lines = [
+        f"Steady uniform flow at theta = {result['theta_deg']:g} deg "
+        f"(mu = tan theta = {result['mu']:.6f}), sigma_zz = {result['sigma_zz']:g}",
+        "",
+        f"{'quantity':<28}{'anisotropic':>14}{'mu(I)':>14}",
+        "-" * 56,
+    ]
+    for label, left, right in rows:
+        right_text = "-" if right is None else f"{right:.6f}"
+        lines.append(f"{label:<28}{left:>14.6f}{right_text:>14}")
+    for title, entry in (("anisotropic", a), ("mu(I)", m)):
+        low, high = entry["steady_theta_range_deg"]
+        lines += ["", f"stress tensor, {title} (x flow, y vorticity, z normal; compression > 0;"
+                  f" steady for {low:.2f} < theta < {high:.2f} deg):"]
+        for row in entry["stress"]:
+            lines.append("  [" + "  ".join(f"{value:+.6f}" for value in row) + "]")
+    return "\n".join(lines)
+
+
+def run_model(args) -> int:
+    """Handler of ``chute model``; errors surface as ValueError (one line, exit code 2)."""
+    result = model_predictions(args.theta_deg, args.sigma_zz)
+    print(json.dumps(result, indent=2) if args.json else _format_table(result))
+    return 0
+
+
+# --- chute calibrate (issue 6) ------------------------------------------------------------
+
+
+def _register_calibrate(subparsers) -> None:
+    """Add ``chute calibrate`` (fits of Eqs 40-41 and nu(I) from DEM profile files)."""
+    parser = subparsers.add_parser(
+        "calibrate",
+        help="fit the mu(I) and anisotropic rheologies and nu(I) to DEM profile files",
+        description=(
+            "Select the bulk of each steady profile (Sec. V C), fit Eqs 40a-d, Eq 41 and "
+            "nu(I) = nu_0 - a I by nonlinear least squares, print the coefficients with "
+            "standard errors beside the paper's, and write calibration.json and figures "
+            "like Figs 10-11 into --output."
+        ),
+    )
+    parser.add_argument("profiles", nargs="+", help="profile files (HDF5, one per run)")
+    parser.add_argument("--width", type=float, default=1.0,
+                        help="coarse-graining width w to calibrate on (default 1.0)")
+    parser.add_argument("--output", default="chute-calibrate",
+                        help="output directory (default ./chute-calibrate)")
+    parser.add_argument("--base-margin", type=float, default=2.0,
+                        help="bulk starts 2w + this above the base (d, default 2)")
+    parser.add_argument("--surface-margin", type=float, default=2.0,
+                        help="bulk ends 2w + this below the surface (d, default 2)")
+    parser.add_argument("--tolerance", type=float, default=0.10,
+                        help="admissible relative deviation of I from its bulk value (0.10)")
+    parser.add_argument("--allow-unsteady", action="store_true",
+                        help="accept profiles without a 'steady' status")
+    parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    parser.set_defaults(handler=run_calibrate)
+
+
+def run_calibrate(args) -> int:
+    """Handler of ``chute calibrate``."""
+    import os
+
+    from .calibration import BulkSelection, calibrate
+
+    selection = BulkSelection(base_margin=args.base_margin, surface_margin=args.surface_margin,
+                              inertial_tolerance=args.tolerance)
+    result = calibrate(args.profiles, width=args.width, selection=selection,
+                       require_steady=not args.allow_unsteady)
+    print(result.format_table())
+    os.makedirs(args.output, exist_ok=True)
+    path = os.path.join(args.output, "calibration.json")
+    with open(path, "w") as handle:
+        handle.write(result.to_json())
+    written = [path]
+    if not args.no_figures:
+        from .calibration_plots import write_calibration_figures
+
+        written += write_calibration_figures(result, args.output)
+    print("wrote " + ", ".join(written))
+    return 0

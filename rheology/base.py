@@ -1,0 +1,199 @@
+"""The interface shared by all rheologies, and helpers shared by their implementations.
+
+``Rheology`` is the contract of ``docs/architecture.md``: the solver and the calibration take
+any object that satisfies it (``MuIRheology``, ``AnisotropicRheology`` or a later model).
+``CoefficientsMixin`` gives the frozen coefficient dataclasses their serialisation to plain
+dicts, JSON and HDF5 attributes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "Rheology",
+    "CoefficientsMixin",
+    "as_inertial_number",
+    "as_friction",
+    "check_angle_deg",
+    "check_positive",
+    "check_finite",
+]
+
+
+@runtime_checkable
+class Rheology(Protocol):
+    """A local constitutive model of steady simple shear, parametrised by the inertial number.
+
+    The inertial number is always I = γ̇ d √(ρ_p / p) (Eq 1) with p = ``pressure(sigma_zz)``.
+    Compressive stress is positive; in chute flow σ_zz > 0, σ_xz < 0 and the Cartesian
+    friction μ = −σ_xz/σ_zz (Eq 28) equals tan θ.
+
+    Attributes
+    ----------
+    coefficients
+        Frozen dataclass of the model's coefficients, with ``to_dict/from_dict``,
+        ``to_json/from_json`` and ``to_hdf5_attrs/from_hdf5_attrs``.
+    name : str
+        Short identifier, ``"mu-i"`` or ``"anisotropic"``.
+    friction_bounds : tuple of float
+        ``(mu_arrest, mu_max)``: steady flow exists for ``mu_arrest < mu < mu_max``.
+    """
+
+    coefficients: Any
+    name: str
+
+    def friction(self, I):
+        """Cartesian friction μ(I) = −σ_xz/σ_zz (Eq 41 or Eq 42b), shape of ``I``."""
+
+    def friction_derivative(self, I):
+        """Analytic dμ/dI, shape of ``I``."""
+
+    def inertial_number(self, mu):
+        """Inverse of ``friction``: 0 at or below the arrest friction, ``NoSteadyFlowError``
+        at or above the maximum friction."""
+
+    @property
+    def friction_bounds(self) -> tuple[float, float]:
+        """``(mu_arrest, mu_max)``."""
+
+    def pressure(self, sigma_zz):
+        """Pressure p = σ_zz/β_p (Eq 40a; β_p = 1 for μ(I)), shape of ``sigma_zz``."""
+
+    def stress(self, I, sigma_zz):
+        """Full Cartesian stress tensor, shape ``broadcast(I, sigma_zz).shape + (3, 3)``."""
+
+
+# ---------------------------------------------------------------------------------------
+# Serialisation of frozen coefficient dataclasses
+# ---------------------------------------------------------------------------------------
+
+_CLASS_ATTRIBUTE = "coefficients_class"
+
+
+class CoefficientsMixin:
+    """Serialisation for a frozen dataclass whose fields are all floats.
+
+    ``from_*`` methods are strict: unknown or missing keys raise ``ValueError`` naming them,
+    so that a file written for another model (or with a typo) is never silently accepted.
+    The dataclass's ``__post_init__`` then validates the values.
+    """
+
+    def to_dict(self) -> dict[str, float]:
+        """The coefficients as a ``{field name: float}`` dict."""
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]):
+        """Build from a dict with exactly the dataclass's field names as keys."""
+        if not isinstance(values, dict):
+            raise ValueError(f"{cls.__name__}.from_dict expects a dict, got {type(values).__name__}")
+        expected = {f.name for f in dataclasses.fields(cls)}
+        given = set(values)
+        unknown = sorted(given - expected)
+        missing = sorted(expected - given)
+        if unknown or missing:
+            parts = []
+            if unknown:
+                parts.append(f"unknown key(s) {unknown}")
+            if missing:
+                parts.append(f"missing key(s) {missing}")
+            raise ValueError(
+                f"{cls.__name__}: {' and '.join(parts)}; expected exactly {sorted(expected)}"
+            )
+        converted = {}
+        for key, value in values.items():
+            try:
+                converted[key] = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{cls.__name__}: {key} must be a number, got {value!r}") from None
+        return cls(**converted)
+
+    def to_json(self, **dumps_kwargs) -> str:
+        """JSON object of ``to_dict()``."""
+        return json.dumps(self.to_dict(), **dumps_kwargs)
+
+    @classmethod
+    def from_json(cls, text: str):
+        """Inverse of ``to_json``."""
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{cls.__name__}.from_json: invalid JSON ({error})") from None
+        return cls.from_dict(values)
+
+    def to_hdf5_attrs(self, h5obj) -> None:
+        """Write the coefficients as attributes of an h5py group or dataset.
+
+        Writes one float attribute per field plus ``coefficients_class`` (the class name).
+        The object should be dedicated to the coefficients (e.g. a group
+        ``rheology/coefficients``), because ``from_hdf5_attrs`` rejects unknown attributes.
+        """
+        for key, value in self.to_dict().items():
+            h5obj.attrs[key] = value
+        h5obj.attrs[_CLASS_ATTRIBUTE] = type(self).__name__
+
+    @classmethod
+    def from_hdf5_attrs(cls, h5obj):
+        """Inverse of ``to_hdf5_attrs``; rejects unknown/missing attributes."""
+        values = {key: h5obj.attrs[key] for key in h5obj.attrs.keys()}
+        stored_class = values.pop(_CLASS_ATTRIBUTE, None)
+        if stored_class is not None:
+            if isinstance(stored_class, bytes):
+                stored_class = stored_class.decode()
+            if str(stored_class) != cls.__name__:
+                raise ValueError(
+                    f"{cls.__name__}.from_hdf5_attrs: the attributes hold {stored_class}, "
+                    f"not {cls.__name__}"
+                )
+        return cls.from_dict({key: np.asarray(value).item() for key, value in values.items()})
+
+
+# ---------------------------------------------------------------------------------------
+# Validation helpers
+# ---------------------------------------------------------------------------------------
+
+
+def check_finite(owner: str, name: str, value: float) -> None:
+    """Raise ``ValueError`` unless ``value`` is a finite real number."""
+    if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+        raise ValueError(f"{owner}: {name} must be a finite number, got {value!r}")
+
+
+def check_positive(owner: str, name: str, value: float) -> None:
+    """Raise ``ValueError`` unless ``value`` is finite and > 0."""
+    check_finite(owner, name, value)
+    if not value > 0:
+        raise ValueError(f"{owner}: {name} must be > 0, got {value!r}")
+
+
+def check_angle_deg(owner: str, name: str, value: float) -> None:
+    """Raise ``ValueError`` unless 0 < ``value`` < 90 (degrees)."""
+    check_finite(owner, name, value)
+    if not 0.0 < value < 90.0:
+        raise ValueError(f"{owner}: {name} must lie in (0, 90) degrees, got {value!r}")
+
+
+def as_inertial_number(I) -> np.ndarray:
+    """Validate inertial numbers: float array, finite, non-negative (shape preserved)."""
+    array = np.asarray(I, dtype=float)
+    if np.isnan(array).any():
+        raise ValueError("inertial number I contains NaN")
+    if not np.isfinite(array).all():
+        raise ValueError("inertial number I must be finite, got inf")
+    if (array < 0).any():
+        raise ValueError(f"inertial number I must be >= 0, got min(I) = {array.min():g}")
+    return array
+
+
+def as_friction(mu) -> np.ndarray:
+    """Validate friction values: float array without NaN (shape preserved)."""
+    array = np.asarray(mu, dtype=float)
+    if np.isnan(array).any():
+        raise ValueError("friction mu contains NaN")
+    return array

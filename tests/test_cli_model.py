@@ -1,0 +1,82 @@
+"""``chute model``: table, JSON output, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from rheology import AnisotropicRheology, MuIRheology
+from solver.cli import main
+
+
+def run(capsys, *argv):
+    code = main(["model", *argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_table_at_28_degrees(capsys):
+    code, out, err = run(capsys, "--theta-deg", "28")
+    assert code == 0 and err == ""
+    I_aniso = float(AnisotropicRheology().inertial_number(math.tan(math.radians(28))))
+    lines = {line.split("  ")[0].strip(): line for line in out.splitlines() if line.strip()}
+    assert f"{I_aniso:.6f}" in lines["I (inertial number)"]
+    assert "0.353511" in lines["I (inertial number)"]  # μ(I): the paper's 0.354
+    assert "1.048276" in lines["K = sigma_xx/sigma_zz"]
+    for label in ("s_D*", "Lambda12", "Delta phi [deg]", "Delta phi [rad]", "beta_p", "K_y", "N1", "N2"):
+        assert any(key.startswith(label) for key in lines), label
+    assert out.count("stress tensor") == 2
+
+
+def test_json_matches_the_models(capsys):
+    code, out, _ = run(capsys, "--theta-deg", "25", "--sigma-zz", "3.0", "--json")
+    assert code == 0
+    result = json.loads(out)
+    mu = math.tan(math.radians(25))
+    aniso, mu_i = AnisotropicRheology(), MuIRheology()
+    I = float(aniso.inertial_number(mu))
+    a = result["anisotropic"]
+    assert a["inertial_number"] == pytest.approx(I)
+    assert a["friction"] == pytest.approx(mu)
+    assert a["lag_angle_deg"] == pytest.approx(math.degrees(a["lag_angle_rad"]))
+    assert a["deviatoric_ratio"] == pytest.approx(float(aniso.deviatoric_ratio(I)))
+    np.testing.assert_allclose(a["stress"], aniso.stress(I, 3.0))
+    np.testing.assert_allclose(result["mu_i"]["stress"], mu_i.stress(mu_i.inertial_number(mu), 3.0))
+    assert result["mu_i"]["N1"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "theta, message",
+    [
+        ("36", "no steady flow for the anisotropic rheology .* deg < theta < 34.7595 deg"),
+        ("45", "no steady flow"),
+        ("15", "arrest angle"),
+        ("95", r"must lie in \(0, 90\)"),
+        ("nan", r"must lie in \(0, 90\)"),
+    ],
+)
+def test_outside_the_steady_range_is_one_line_and_exit_2(capsys, theta, message):
+    code, out, err = run(capsys, "--theta-deg", theta)
+    assert code == 2
+    assert out == ""
+    assert len(err.strip().splitlines()) == 1
+    assert err.startswith("chute model: error: ")
+    assert re.search(message, err)
+
+
+def test_bad_sigma_zz(capsys):
+    code, _, err = run(capsys, "--theta-deg", "28", "--sigma-zz", "-1")
+    assert code == 2 and "--sigma-zz must be finite and > 0" in err
+
+
+@pytest.mark.skipif(shutil.which("chute") is None, reason="console script not installed")
+def test_console_script():
+    completed = subprocess.run(["chute", "model", "--theta-deg", "28"], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    assert "K_y = sigma_yy/sigma_zz" in completed.stdout

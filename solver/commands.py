@@ -1,9 +1,212 @@
-"""Sub-commands of ``chute`` (see ``solver/cli.py``). Filled in by the issue that owns them."""
+"""Sub-commands of ``chute`` from the solver package (see ``solver/cli.py``).
+
+``chute solve`` (issue 5) solves the steady chute flow with one or both rheologies, prints a
+table, writes the profiles as HDF5 (``rheology.profiles`` schema) and a PNG figure.
+``chute compare`` (issue 6) is to be registered here as well (add a ``_register_compare``
+and call it from ``register``).
+"""
 
 from __future__ import annotations
 
-__all__ = ["register"]
+import argparse
+import math
+import os
+import sys
+import tempfile
+
+__all__ = ["register", "run_solve", "run_compare", "RHEOLOGY_CHOICES"]
+
+RHEOLOGY_CHOICES = ("anisotropic", "mu-i", "both")
+#: Fractions of the height at which the table samples the profiles.
+TABLE_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
 def register(subparsers) -> None:
-    """Add this module's sub-commands to the ``chute`` parser (none yet)."""
+    """Add this module's sub-commands to the ``chute`` parser."""
+    _register_solve(subparsers)
+    _register_compare(subparsers)  # chute compare (issue 6), at the end of this file
+
+
+def _register_solve(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "solve",
+        help="steady chute-flow profiles from the 1D finite-element solver",
+        description=(
+            "Steady uniform flow down an incline (1D finite elements, scikit-fem) with the "
+            "anisotropic rheology (Eqs 40-42) and/or the mu(I) rheology (Eq 41). Prints a "
+            "table, writes one HDF5 profiles file per model and a PNG figure to --output."
+        ),
+    )
+    parser.add_argument("--theta-deg", type=float, default=24.0, help="inclination in degrees (default 24)")
+    parser.add_argument("--height", type=float, default=20.0, help="flow height in d (default 20)")
+    parser.add_argument("--rheology", choices=RHEOLOGY_CHOICES, default="both",
+                        help="model(s) to solve (default both)")
+    parser.add_argument("--elements", type=int, default=200, help="number of elements (default 200)")
+    parser.add_argument("--order", type=int, choices=(1, 2), default=2, help="element order (default 2)")
+    parser.add_argument("--volume-fraction", type=float, default=0.58,
+                        help="constant volume fraction (default 0.58)")
+    parser.add_argument("--grading", type=float, default=2.0,
+                        help="mesh grading exponent >= 1 towards the surface (default 2; 1 is uniform)")
+    parser.add_argument("--output", default=None, metavar="DIR",
+                        help="directory for profile_<model>.h5 and profiles.png (created if "
+                             "missing); nothing is written without it")
+    parser.set_defaults(handler=run_solve)
+
+
+def _rheologies(choice: str):
+    from rheology import AnisotropicRheology, MuIRheology
+
+    if choice == "both":
+        return [AnisotropicRheology(), MuIRheology()]
+    return [AnisotropicRheology()] if choice == "anisotropic" else [MuIRheology()]
+
+
+def _format_table(profiles) -> str:
+    import numpy as np
+
+    lines = []
+    for profile in profiles:
+        summary = profile.summary()
+        lines.append(
+            f"{summary['rheology']}: {summary['status']}, theta = {summary['theta_deg']:g} deg, "
+            f"h = {profile.height:g}, Q = {summary['flow_rate']:.6g}, "
+            f"u_mean = {summary['depth_averaged_velocity']:.6g}, "
+            f"u_surface = {summary['surface_velocity']:.6g}, "
+            f"tau_base = {summary['basal_shear_stress']:.6g}, "
+            f"sigma_zz_base = {summary['basal_sigma_zz']:.6g}"
+        )
+    header = f"{'model':>12} {'z':>8} {'u':>10} {'shear_rate':>11} {'I':>8} {'sigma_zz':>10} " \
+             f"{'sigma_xz':>10} {'K':>7} {'K_y':>7}"
+    lines.append(header)
+    for profile in profiles:
+        for fraction in TABLE_FRACTIONS:
+            i = int(np.argmin(np.abs(profile.z - fraction * profile.height)))
+            K = profile.K[i] if profile.K is not None else math.nan
+            K_y = profile.K_y[i] if profile.K_y is not None else math.nan
+            lines.append(
+                f"{profile.rheology_name:>12} {profile.z[i]:8.3f} {profile.u[i]:10.5g} "
+                f"{profile.shear_rate[i]:11.5g} {profile.inertial_number[i]:8.4f} "
+                f"{profile.sigma_zz[i]:10.5g} {profile.sigma_xz[i]:10.5g} {K:7.4f} {K_y:7.4f}"
+            )
+    return "\n".join(lines)
+
+
+def _write_figure(profiles, path: str) -> None:
+    """Velocity, shear rate, inertial number and normal-stress ratios of all models."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(14, 4), constrained_layout=True)
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, 4, sharey=True)
+    styles = {"anisotropic": "-", "mu-i": "--"}
+    for profile in profiles:
+        style = styles.get(profile.rheology_name, ":")
+        label = profile.rheology_name
+        axes[0].plot(profile.u, profile.z, style, label=label)
+        axes[1].plot(profile.shear_rate, profile.z, style, label=label)
+        axes[2].plot(profile.inertial_number, profile.z, style, label=label)
+        if profile.K is not None:
+            axes[3].plot(profile.K, profile.z, style, color="C3", label=f"K, {label}")
+            axes[3].plot(profile.K_y, profile.z, style, color="C4", label=f"K_y, {label}")
+    for ax, xlabel in zip(axes, ("velocity u", "shear rate du/dz", "inertial number I",
+                                 "stress ratios")):
+        ax.set_xlabel(xlabel)
+        ax.legend(fontsize="small")
+    axes[0].set_ylabel("z (d)")
+    first = profiles[0]
+    figure.suptitle(f"steady chute flow, theta = {first.theta_deg:g} deg, h = {first.height:g}")
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(suffix=".png.tmp", dir=directory)
+    os.close(fd)
+    try:
+        figure.savefig(tmp, format="png", dpi=120)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def run_solve(args: argparse.Namespace) -> int:
+    """Handler of ``chute solve``; returns 0, or 1 if a model has no steady flow."""
+    from rheology.errors import NoSteadyFlowError
+
+    from .density import ConstantVolumeFraction
+    from .problem import ChuteProblem
+    from .steady import solve_steady
+
+    density = ConstantVolumeFraction(args.volume_fraction)
+    profiles, failures = [], []
+    for rheology in _rheologies(args.rheology):
+        problem = ChuteProblem(
+            theta_deg=args.theta_deg, height=args.height, rheology=rheology, density=density,
+            element_order=args.order, n_elements=args.elements, mesh_grading=args.grading,
+        )
+        try:
+            profiles.append(solve_steady(problem))
+        except NoSteadyFlowError as error:
+            if args.rheology != "both":
+                raise
+            failures.append(error)
+            print(f"{rheology.name}: {error}", file=sys.stderr)
+    if not profiles:
+        raise failures[0]
+    print(_format_table(profiles))
+    if args.output is not None:
+        os.makedirs(args.output, exist_ok=True)
+        for profile in profiles:
+            path = os.path.join(args.output, f"profile_{profile.rheology_name}.h5")
+            profile.write(path)
+            print(f"wrote {path}")
+        figure_path = os.path.join(args.output, "profiles.png")
+        _write_figure(profiles, figure_path)
+        print(f"wrote {figure_path}")
+    return 1 if failures else 0
+
+
+# --- chute compare (issue 6) --------------------------------------------------------------
+
+
+def _register_compare(subparsers) -> None:
+    """Add ``chute compare``: calibrate on DEM profiles, solve both models, compare."""
+    parser = subparsers.add_parser(
+        "compare",
+        help="DEM profiles beside the calibrated continuum models (default: shipped dataset)",
+        description=(
+            "Calibrate the anisotropic and mu(I) rheologies and nu(I) on steady DEM profile "
+            "files (Sec. V C, VI), solve the steady chute flow with each model (calibrated and "
+            "paper coefficients) at each DEM inclination with the DEM's mass per area, and "
+            "write a Markdown report, JSON and figures. Without files, uses the reference "
+            "dataset shipped in dem_reference/data/reference."
+        ),
+    )
+    parser.add_argument("profiles", nargs="*", help="DEM profile files (default: the shipped dataset)")
+    parser.add_argument("--width", type=float, default=1.0, help="coarse-graining width w (default 1)")
+    parser.add_argument("--output", default="chute-compare", metavar="DIR",
+                        help="output directory (default ./chute-compare)")
+    parser.add_argument("--no-paper", action="store_true",
+                        help="omit the predictions with the paper's coefficients")
+    parser.add_argument("--elements", type=int, default=200, help="P2 elements per solve (default 200)")
+    parser.set_defaults(handler=run_compare)
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    """Handler of ``chute compare``."""
+    from .compare import compare, write_report
+
+    files = list(args.profiles)
+    if not files:
+        from dem_reference.reference import reference_files
+
+        files = [str(f) for f in reference_files()]  # FileNotFoundError says how to regenerate
+    comparison = compare(files, width=args.width, include_paper=not args.no_paper,
+                         n_elements=args.elements)
+    print(comparison.calibration.format_table())
+    print()
+    print(comparison.format_table())
+    written = write_report(comparison, args.output,
+                           command="chute compare " + " ".join(args.profiles))
+    print(f"report: {written[0]} ({len(written) - 1} more files in {args.output})")
+    return 0

@@ -1,0 +1,452 @@
+"""Depth profiles and their HDF5 file format (schema: ``docs/data-format.md``).
+
+One container for every depth-resolved result of the project: coarse-grained DEM profiles
+(``dem_reference.coarse_graining``, one :class:`ProfileSet` per coarse-graining width w) and
+continuum solutions (``solver``, one set, ``width=None``). Calibration reads both through
+:meth:`Profiles.read`.
+
+Layout of a file::
+
+    /                       root attributes: schema, schema_version, source, package_version,
+                            created, plus free provenance (seed, theta, N, box, ...)
+    /<set name>/            one group per width, e.g. "w_0.05", "w_1", or "continuum";
+                            attribute ``width`` (absent for a continuum profile)
+    /<set name>/<field>     dataset, first axis along z; attributes ``units``, ``description``
+
+Units are the paper's dimensionless units d = m = g = 1 (Sec. II); the ``units`` attribute
+spells them in terms of d, m, g.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+__all__ = [
+    "FieldSpec",
+    "FIELD_SPECS",
+    "REQUIRED_FIELDS",
+    "SCHEMA_NAME",
+    "SCHEMA_VERSION",
+    "ProfileSet",
+    "Profiles",
+    "ProfilesFormatError",
+    "width_group_name",
+]
+
+SCHEMA_NAME = "granular-chute-profiles"
+SCHEMA_VERSION = 1
+
+# units in the paper's dimensionless system (d = m = g = 1)
+_LENGTH = "d"
+_DENSITY = "m d^-3"
+_VELOCITY = "(g d)^1/2"
+_STRESS = "m g d^-2"
+_RATE = "(g/d)^1/2"
+_NONE = "1"
+
+
+class ProfilesFormatError(ValueError):
+    """A profiles file, group or field is missing, malformed or inconsistent.
+
+    A ``ValueError`` so that the ``chute`` command line reports it as one clear line. A file
+    that does not exist raises ``FileNotFoundError`` instead.
+    """
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """Shape, units and meaning of a known profile field.
+
+    Attributes
+    ----------
+    trailing_shape : tuple of int
+        Shape after the leading z axis: ``()`` scalar, ``(3,)`` vector, ``(3, 3)`` tensor.
+    units : str
+        Units in d, m, g.
+    description : str
+        Meaning and the paper's equation.
+    """
+
+    trailing_shape: tuple[int, ...]
+    units: str
+    description: str
+
+
+def _descriptor_specs() -> dict[str, FieldSpec]:
+    specs = {}
+    tensors = {
+        "stress": ("total stress", _STRESS),
+        "contact_stress": ("contact stress", _STRESS),
+        "kinetic_stress": ("kinetic stress", _STRESS),
+        "fabric": ("fabric", _NONE),
+    }
+    for prefix, (label, units) in tensors.items():
+        specs[f"{prefix}_pressure"] = FieldSpec((), units, f"tr/3 of the {label} (Eq 10b)")
+        specs[f"{prefix}_deviatoric_ratio"] = FieldSpec(
+            (), _NONE, f"s_D* of the symmetric part of the {label} (Eq 30a)")
+        specs[f"{prefix}_eigenvalue_ratio"] = FieldSpec(
+            (), _NONE, f"Lambda_12 = lambda2/lambda1 of the {label} deviator (Eq 30b)")
+        specs[f"{prefix}_orientation"] = FieldSpec(
+            (), "rad", f"orientation phi of the major principal direction of the {label} (Eq 24)")
+        specs[f"{prefix}_lag_angle"] = FieldSpec(
+            (), "rad", f"Delta phi = phi - pi/4 of the {label}, relative to simple shear (Eq 31)")
+    return specs
+
+
+#: Known fields. Unknown fields may be stored too (first axis along z; units from the writer).
+FIELD_SPECS: dict[str, FieldSpec] = {
+    "z": FieldSpec((), _LENGTH, "height of the grid points, strictly increasing"),
+    "density": FieldSpec((), _DENSITY, "mass density rho (Eq 4)"),
+    "volume_fraction": FieldSpec((), _NONE, "volume fraction nu = rho/rho_p (Eq 6)"),
+    "momentum_density": FieldSpec((3,), f"{_DENSITY} {_VELOCITY}", "momentum density j (Eq 7)"),
+    "velocity": FieldSpec((3,), _VELOCITY, "velocity V = j/rho (Eq 8)"),
+    "stress": FieldSpec((3, 3), _STRESS,
+                        "total stress, compressive positive; DEM: contact + reduced kinetic "
+                        "stress (Eqs 10a, 34)"),
+    "contact_stress": FieldSpec((3, 3), _STRESS,
+                                "contact stress sigma^c, flow-flow plus flow-base (Eqs 10d-e); "
+                                "[a, b] = sum f_a r_b"),
+    "base_contact_stress": FieldSpec((3, 3), _STRESS, "flow-base part of sigma^c (Eq 10e)"),
+    "kinetic_stress": FieldSpec((3, 3), _STRESS, "kinetic stress sigma^k (Eqs 10c, 11)"),
+    "reduced_kinetic_stress": FieldSpec((3, 3), _STRESS,
+                                        "kinetic stress with xx reduced by rho gamma_dot^2 w^2/3 "
+                                        "(Eq 34)"),
+    "momentum_flux": FieldSpec((3, 3), _STRESS, "sum m v v W, time averaged (Eq 10c before "
+                                                "subtracting rho V V)"),
+    "pressure": FieldSpec((), _STRESS, "pressure p = tr(stress)/3 (Eq 10b)"),
+    "traction": FieldSpec((3,), f"{_STRESS} d^-1", "boundary interaction force density t (Eq 12)"),
+    "granular_temperature": FieldSpec((), "g d", "T_g = tr(sigma^k)/(3 rho) (Eq 14)"),
+    "reduced_granular_temperature": FieldSpec(
+        (), "g d", "T'_g = (sigma^k'_xx + sigma^k_yy + sigma^k_zz)/(3 rho) (Sec. V A)"),
+    "kinetic_temperature": FieldSpec((), "m g d", "T_B = tr(sigma^k)/(3 n), n = rho/m (Sec. III C)"),
+    "fabric": FieldSpec((3, 3), _NONE, "fabric tensor F (Eq 15)"),
+    "coordination_number": FieldSpec((), _NONE, "Z = tr(F)/nu (Eq 16)"),
+    "shear_rate": FieldSpec((), _RATE, "gamma_dot = dV_x/dz; DEM: centred differences (Eq 38)"),
+    "shear_rate_analytic": FieldSpec(
+        (), _RATE, "dV_x/dz from the kernel's analytic derivative, (rho dj_x/dz - j_x drho/dz)/rho^2"),
+    "density_gradient": FieldSpec((), f"{_DENSITY} d^-1", "d rho/dz from the kernel derivative"),
+    "momentum_density_gradient": FieldSpec((3,), f"{_DENSITY} {_VELOCITY} d^-1",
+                                           "dj/dz from the kernel derivative"),
+    "inertial_number": FieldSpec((), _NONE, "I = gamma_dot d sqrt(rho_p/p) (Eq 1)"),
+    **_descriptor_specs(),
+}
+
+#: Fields every profile set must contain (DEM and continuum alike).
+REQUIRED_FIELDS: tuple[str, ...] = (
+    "z", "volume_fraction", "velocity", "stress", "shear_rate", "inertial_number",
+)
+
+
+def width_group_name(width: float | None) -> str:
+    """Group name for a coarse-graining width: ``w_0.05``, ``w_1``; ``continuum`` for None."""
+    if width is None:
+        return "continuum"
+    return f"w_{float(width):g}"
+
+
+def _check_field(set_name: str, name: str, values: np.ndarray, n: int | None) -> None:
+    if values.ndim == 0:
+        raise ProfilesFormatError(f"profile set {set_name!r}: field {name!r} is a scalar; "
+                                  "fields need a leading z axis")
+    if n is not None and values.shape[0] != n:
+        raise ProfilesFormatError(
+            f"profile set {set_name!r}: field {name!r} has {values.shape[0]} points along z, "
+            f"expected {n} (the length of 'z')")
+    spec = FIELD_SPECS.get(name)
+    if spec is not None and values.shape[1:] != spec.trailing_shape:
+        expected = ("n",) + spec.trailing_shape
+        raise ProfilesFormatError(
+            f"profile set {set_name!r}: field {name!r} has shape {values.shape}, expected "
+            f"{expected}")
+
+
+@dataclass(frozen=True, eq=False)
+class ProfileSet:
+    """Depth profiles on one z grid, for one coarse-graining width (or a continuum solution).
+
+    Parameters
+    ----------
+    fields : mapping of str to array_like
+        Field name -> array with leading axis along z, shape ``(n,)``, ``(n, 3)`` or
+        ``(n, 3, 3)`` (see :data:`FIELD_SPECS`). Must contain every name in
+        :data:`REQUIRED_FIELDS`; ``z`` strictly increasing. NaN marks undefined values
+        (e.g. velocity where the density vanishes).
+    width : float or None
+        Coarse-graining width w (> 0); None for a continuum (solver) profile.
+    name : str, optional
+        Group name; default :func:`width_group_name` of ``width``.
+    units : mapping of str to str, optional
+        Units of fields not in :data:`FIELD_SPECS` (known fields use the registry).
+    """
+
+    fields: Mapping[str, Any]
+    width: float | None = None
+    name: str = ""
+    units: Mapping[str, str] | None = None
+
+    def __post_init__(self):
+        name = self.name or width_group_name(self.width)
+        if "/" in name or not name.strip():
+            raise ProfilesFormatError(f"profile set name {name!r} must be non-empty without '/'")
+        object.__setattr__(self, "name", name)
+        if self.width is not None:
+            width = float(self.width)
+            if not (np.isfinite(width) and width > 0):
+                raise ProfilesFormatError(f"profile set {name!r}: width must be a positive "
+                                          f"finite number or None, got {self.width!r}")
+            object.__setattr__(self, "width", width)
+        missing = [f for f in REQUIRED_FIELDS if f not in self.fields]
+        if missing:
+            raise ProfilesFormatError(
+                f"profile set {name!r}: missing required field(s) {missing}; required are "
+                f"{list(REQUIRED_FIELDS)}")
+        arrays = {}
+        for key, value in self.fields.items():
+            if not isinstance(key, str) or not key or "/" in key:
+                raise ProfilesFormatError(f"profile set {name!r}: invalid field name {key!r}")
+            try:
+                array = np.array(value, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ProfilesFormatError(
+                    f"profile set {name!r}: field {key!r} is not numeric ({exc})") from None
+            array.setflags(write=False)
+            arrays[key] = array
+        z = arrays["z"]
+        if z.ndim != 1 or z.size < 1:
+            raise ProfilesFormatError(f"profile set {name!r}: 'z' must be 1-D and non-empty, "
+                                      f"got shape {z.shape}")
+        if not np.isfinite(z).all() or np.any(np.diff(z) <= 0):
+            raise ProfilesFormatError(f"profile set {name!r}: 'z' must be finite and strictly "
+                                      "increasing")
+        for key, array in arrays.items():
+            _check_field(name, key, array, z.size)
+        object.__setattr__(self, "fields", arrays)
+        object.__setattr__(self, "units", dict(self.units or {}))
+
+    @property
+    def z(self) -> np.ndarray:
+        """Grid heights, shape (n,)."""
+        return self.fields["z"]
+
+    def __getitem__(self, field: str) -> np.ndarray:
+        try:
+            return self.fields[field]
+        except KeyError:
+            raise KeyError(f"profile set {self.name!r} has no field {field!r}; available: "
+                           f"{sorted(self.fields)}") from None
+
+    def __contains__(self, field: object) -> bool:
+        return field in self.fields
+
+    def keys(self) -> list[str]:
+        """Field names, sorted."""
+        return sorted(self.fields)
+
+    def units_of(self, field: str) -> str:
+        """Units of a field (registry first, then the set's own ``units``; '' if unknown)."""
+        if field in FIELD_SPECS:
+            return FIELD_SPECS[field].units
+        return self.units.get(field, "")
+
+
+def _encode_attr(value: Any) -> Any:
+    """Convert a provenance value to something HDF5 stores; mappings become JSON strings."""
+    if value is None:
+        return "None"
+    if isinstance(value, (str, bool, int, float, np.integer, np.floating, np.bool_)):
+        return value
+    if isinstance(value, Mapping):
+        return "json:" + json.dumps(value, default=float)
+    array = np.asarray(value)
+    if array.dtype.kind in "biuf":
+        return array
+    return "json:" + json.dumps(list(value), default=str)
+
+
+def _decode_attr(value: Any) -> Any:
+    if isinstance(value, bytes):
+        value = value.decode()
+    if isinstance(value, str):
+        if value.startswith("json:"):
+            return json.loads(value[5:])
+        return None if value == "None" else value
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class Profiles:
+    """A collection of :class:`ProfileSet` (one per width) plus the run's provenance.
+
+    Parameters
+    ----------
+    sets : iterable of ProfileSet
+        Distinct names.
+    provenance : mapping, optional
+        Run parameters and provenance (seed, theta, N, box, averaging window, snapshot
+        interval, ...), stored as root attributes. Values: str, bool, int, float, numeric
+        sequences, or mappings (stored as JSON).
+    source : str
+        What produced the profiles, e.g. ``"dem-coarse-graining"`` or ``"solver"``.
+
+    Examples
+    --------
+    >>> p = Profiles.read("run.h5")                        # doctest: +SKIP
+    >>> p.width(0.05)["volume_fraction"]                   # doctest: +SKIP
+    """
+
+    def __init__(self, sets: Iterable[ProfileSet], provenance: Mapping[str, Any] | None = None,
+                 source: str = "unknown"):
+        sets = list(sets)
+        if not sets:
+            raise ProfilesFormatError("Profiles needs at least one ProfileSet")
+        names = [s.name for s in sets]
+        if len(set(names)) != len(names):
+            raise ProfilesFormatError(f"duplicate profile set names {names}")
+        for s in sets:
+            if not isinstance(s, ProfileSet):
+                raise ProfilesFormatError(f"expected ProfileSet, got {type(s).__name__}")
+        self.sets: dict[str, ProfileSet] = {s.name: s for s in sets}
+        self.provenance: dict[str, Any] = dict(provenance or {})
+        self.source = str(source)
+
+    # ------------------------------------------------------------------ access
+    @property
+    def names(self) -> list[str]:
+        """Profile set (group) names."""
+        return list(self.sets)
+
+    @property
+    def widths(self) -> list[float | None]:
+        """Coarse-graining widths of the sets (None for a continuum set)."""
+        return [s.width for s in self.sets.values()]
+
+    def __getitem__(self, name: str) -> ProfileSet:
+        try:
+            return self.sets[name]
+        except KeyError:
+            raise KeyError(f"no profile set {name!r}; available: {self.names}") from None
+
+    def __iter__(self):
+        return iter(self.sets.values())
+
+    def __len__(self) -> int:
+        return len(self.sets)
+
+    def width(self, w: float | None = None) -> ProfileSet:
+        """The set with coarse-graining width ``w`` (relative tolerance 1e-9).
+
+        With ``w=None`` and a single set, that set.
+        """
+        if w is None:
+            if len(self.sets) == 1:
+                return next(iter(self.sets.values()))
+            raise KeyError(f"several profile sets {self.names}; pass a width")
+        for s in self.sets.values():
+            if s.width is not None and abs(s.width - w) <= 1e-9 * max(abs(w), 1.0):
+                return s
+        raise KeyError(f"no profile set with width {w!r}; widths: {self.widths}")
+
+    # --------------------------------------------------------------------- I/O
+    def write(self, path: str | os.PathLike) -> None:
+        """Write to an HDF5 file atomically (temp file in the same directory, then rename)."""
+        import h5py
+
+        from importlib import metadata
+
+        path = os.fspath(path)
+        directory = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(directory):
+            raise FileNotFoundError(f"directory {directory!r} for profiles file does not exist")
+        try:
+            version = metadata.version("granular-chute")
+        except metadata.PackageNotFoundError:  # pragma: no cover - not installed
+            version = "unknown"
+        fd, tmp = tempfile.mkstemp(suffix=".h5.tmp", dir=directory)
+        os.close(fd)
+        try:
+            with h5py.File(tmp, "w") as f:
+                for key, value in self.provenance.items():
+                    f.attrs[key] = _encode_attr(value)
+                f.attrs["schema"] = SCHEMA_NAME
+                f.attrs["schema_version"] = SCHEMA_VERSION
+                f.attrs["source"] = self.source
+                f.attrs.setdefault("package_version", version)
+                f.attrs.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat())
+                for s in self.sets.values():
+                    group = f.create_group(s.name)
+                    if s.width is not None:
+                        group.attrs["width"] = s.width
+                    for field, values in s.fields.items():
+                        ds = group.create_dataset(field, data=values)
+                        ds.attrs["units"] = s.units_of(field)
+                        spec = FIELD_SPECS.get(field)
+                        ds.attrs["description"] = spec.description if spec else ""
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> "Profiles":
+        """Read a profiles file written by :meth:`write`.
+
+        Raises
+        ------
+        FileNotFoundError
+            The file does not exist.
+        ProfilesFormatError
+            Not an HDF5 file, wrong schema, or a group lacks a required field or has a
+            malformed one (the message names file, group and field).
+        """
+        import h5py
+
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"profiles file {path!r} does not exist")
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            raise ProfilesFormatError(f"{path!r} is not a readable HDF5 file ({exc})") from None
+        with f:
+            schema = _decode_attr(f.attrs.get("schema", None))
+            if schema != SCHEMA_NAME:
+                raise ProfilesFormatError(
+                    f"{path!r}: root attribute 'schema' is {schema!r}, expected {SCHEMA_NAME!r}")
+            version = _decode_attr(f.attrs.get("schema_version", None))
+            if version != SCHEMA_VERSION:
+                raise ProfilesFormatError(f"{path!r}: schema_version {version!r} is not "
+                                          f"supported (expected {SCHEMA_VERSION})")
+            provenance = {k: _decode_attr(v) for k, v in f.attrs.items()
+                          if k not in ("schema", "schema_version", "source")}
+            source = _decode_attr(f.attrs.get("source", "unknown"))
+            sets = []
+            for name, group in f.items():
+                if not isinstance(group, h5py.Group):
+                    raise ProfilesFormatError(f"{path!r}: root member {name!r} is not a group")
+                fields, units = {}, {}
+                for field, ds in group.items():
+                    if not isinstance(ds, h5py.Dataset):
+                        raise ProfilesFormatError(
+                            f"{path!r}: group {name!r} member {field!r} is not a dataset")
+                    fields[field] = ds[()]
+                    units[field] = _decode_attr(ds.attrs.get("units", ""))
+                width = group.attrs.get("width", None)
+                try:
+                    sets.append(ProfileSet(fields, None if width is None else float(width),
+                                           name=name, units=units))
+                except ProfilesFormatError as exc:
+                    raise ProfilesFormatError(f"{path!r}: {exc}") from None
+            if not sets:
+                raise ProfilesFormatError(f"{path!r}: file contains no profile set (group)")
+        return cls(sets, provenance=provenance, source=source)

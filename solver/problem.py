@@ -1,0 +1,158 @@
+"""The chute-flow problem: geometry, rheology, density closure, boundary and numerical settings."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Union
+
+import numpy as np
+
+from rheology.base import Rheology
+
+from .density import ConstantVolumeFraction, LinearVolumeFraction
+
+__all__ = ["ChuteProblem", "DensityClosure"]
+
+DensityClosure = Union[ConstantVolumeFraction, LinearVolumeFraction]
+NEWTON_METHODS = ("primal-dual", "primal")
+
+
+def _check_number(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"ChuteProblem: {name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"ChuteProblem: {name} must be finite, got {value!r}")
+
+
+def _check_integer(name: str, value, admissible: str, ok) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not ok(value):
+        raise ValueError(f"ChuteProblem: {name} must be {admissible}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ChuteProblem:
+    """Uniform flow of depth ``height`` down a plane inclined at ``theta_deg``.
+
+    Units d = m = g = 1; z ∈ [0, h] is normal to the base, u(z) the down-slope velocity.
+
+    Parameters
+    ----------
+    theta_deg : float
+        Inclination θ in degrees, 0 < θ < 90.
+    height : float
+        Flow height h > 0 (particle diameters).
+    rheology : rheology.Rheology
+        Any model satisfying the ``rheology.Rheology`` protocol (``MuIRheology``,
+        ``AnisotropicRheology``).
+    density : ConstantVolumeFraction or LinearVolumeFraction
+        Volume-fraction closure ν(I); ρ = ρ_p ν. Default ν̄ = 0.58.
+    slip_velocity : float
+        Prescribed base velocity u(0) (Dirichlet). Default 0, no slip. Ignored only in the
+        sense that it must be 0 when ``slip_coefficient`` is given.
+    slip_coefficient : float or None
+        If given, a linear (Navier) slip law τ(0) = k u(0) with k > 0 replaces the Dirichlet
+        condition.
+    element_order : int
+        1 (ElementLineP1) or 2 (ElementLineP2).
+    n_elements : int
+        Number of elements, ≥ 1.
+    mesh_grading : float
+        Exponent q ≥ 1 of the node distribution z_i = h [1 − (1 − i/N)^q]; q > 1 refines
+        towards the free surface, where the Bagnold velocity ∝ (h − z)^{3/2} has an unbounded
+        second derivative. Default 2, which (about) restores the optimal convergence orders
+        of P1 and P2 (see ``docs/solver.md``); 1 is a uniform mesh.
+    regularisation : float
+        Shear-rate scale ε > 0 (units √(g/d)) of the yield-stress regularisation
+        τ = μ(I) σ_zz γ̇ / √(γ̇² + ε²) (see ``solver.constitutive``). Default 1e-6: the
+        steady velocity differs from the unregularised one by O(ε²) relative, and a layer
+        below the yield stress creeps with γ̇ ≲ ε.
+    newton_tolerance : float
+        Relative tolerance of the Newton residual, in (0, 1).
+    max_newton_iterations : int
+        Newton iteration limit, ≥ 1.
+    newton_method : str
+        ``"primal-dual"`` (default; the dual variable q ≈ γ̇/√(γ̇² + ε²) gives a far less
+        stiff Jacobian while a yield front moves) or ``"primal"`` (exact tangent), see
+        ``ChuteDiscretisation.newton``.
+    """
+
+    theta_deg: float
+    height: float
+    rheology: Rheology
+    density: DensityClosure = field(default_factory=ConstantVolumeFraction)
+    slip_velocity: float = 0.0
+    slip_coefficient: float | None = None
+    element_order: int = 2
+    n_elements: int = 200
+    mesh_grading: float = 2.0
+    regularisation: float = 1e-6
+    newton_tolerance: float = 1e-10
+    max_newton_iterations: int = 200
+    newton_method: str = "primal-dual"
+
+    def __post_init__(self) -> None:
+        _check_number("theta_deg", self.theta_deg)
+        if not 0.0 < self.theta_deg < 90.0:
+            raise ValueError(
+                f"ChuteProblem: theta_deg must lie in (0, 90) degrees, got {self.theta_deg!r}"
+            )
+        _check_number("height", self.height)
+        if not self.height > 0.0:
+            raise ValueError(f"ChuteProblem: height must be > 0, got {self.height!r}")
+        if not isinstance(self.rheology, Rheology):
+            raise ValueError(
+                "ChuteProblem: rheology must implement the rheology.Rheology protocol "
+                f"(friction, friction_derivative, pressure, stress, ...), got {self.rheology!r}"
+            )
+        if not isinstance(self.density, (ConstantVolumeFraction, LinearVolumeFraction)):
+            raise ValueError(
+                "ChuteProblem: density must be a ConstantVolumeFraction or LinearVolumeFraction, "
+                f"got {self.density!r}"
+            )
+        _check_number("slip_velocity", self.slip_velocity)
+        if self.slip_coefficient is not None:
+            _check_number("slip_coefficient", self.slip_coefficient)
+            if not self.slip_coefficient > 0.0:
+                raise ValueError(
+                    f"ChuteProblem: slip_coefficient must be > 0, got {self.slip_coefficient!r}"
+                )
+            if self.slip_velocity != 0.0:
+                raise ValueError(
+                    "ChuteProblem: give either slip_velocity (prescribed base velocity) or "
+                    "slip_coefficient (slip law), not both"
+                )
+        _check_integer("element_order", self.element_order, "1 or 2", lambda v: v in (1, 2))
+        _check_integer("n_elements", self.n_elements, "an integer >= 1", lambda v: v >= 1)
+        _check_number("mesh_grading", self.mesh_grading)
+        if not self.mesh_grading >= 1.0:
+            raise ValueError(f"ChuteProblem: mesh_grading must be >= 1, got {self.mesh_grading!r}")
+        _check_number("regularisation", self.regularisation)
+        if not self.regularisation > 0.0:
+            raise ValueError(
+                f"ChuteProblem: regularisation must be > 0, got {self.regularisation!r}"
+            )
+        _check_number("newton_tolerance", self.newton_tolerance)
+        if not 0.0 < self.newton_tolerance < 1.0:
+            raise ValueError(
+                f"ChuteProblem: newton_tolerance must lie in (0, 1), got {self.newton_tolerance!r}"
+            )
+        _check_integer(
+            "max_newton_iterations", self.max_newton_iterations, "an integer >= 1",
+            lambda v: v >= 1,
+        )
+
+        if self.newton_method not in NEWTON_METHODS:
+            raise ValueError(
+                f"ChuteProblem: newton_method must be one of {NEWTON_METHODS}, "
+                f"got {self.newton_method!r}"
+            )
+
+    @property
+    def theta(self) -> float:
+        """Inclination in radians."""
+        return math.radians(self.theta_deg)
+
+    def with_theta(self, theta_deg: float) -> "ChuteProblem":
+        """A copy at another inclination (validated)."""
+        return replace(self, theta_deg=theta_deg)

@@ -1,3 +1,68 @@
-"""Built-in DEM of steady chute flow and coarse graining. Work in progress: see issues 3 and 4."""
+"""Built-in DEM of steady chute flow (paper Sec. II) and coarse graining.
 
-__all__: list[str] = []
+Engine: :class:`ContactParams`, :class:`DEMSystem` (numba step loop), :class:`Snapshot`,
+:class:`Contacts`, :class:`SnapshotAccumulator`. Chute layer: :class:`ChuteParams`,
+:func:`run_chute` (insertion → steady state → averaging window, checkpoint/restart),
+:class:`ChuteResult`, the rough base (:func:`make_rough_base`) and LAMMPS data files
+(:func:`read_data`, :func:`write_data`). See ``docs/dem.md``.
+
+The names are imported lazily on first access (PEP 562), so that importing
+``dem_reference.cli`` for ``chute --help`` does not load numba.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# public name -> submodule that defines it
+_EXPORTS = {
+    # engine
+    "ContactParams": "params",
+    "DEMSystem": "system",
+    "SimulationBlowUpError": "system",
+    "Snapshot": "snapshot",
+    "Contacts": "snapshot",
+    "SnapshotAccumulator": "snapshot",
+    # chute layer
+    "BaseParams": "base",
+    "BaseRoughness": "base",
+    "base_roughness": "base",
+    "make_rough_base": "base",
+    "ChuteParams": "chute",
+    "ChuteResult": "chute",
+    "ChuteStatus": "chute",
+    "InitialConfiguration": "chute",
+    "SteadyStateDetector": "chute",
+    "insert_flow_particles": "chute",
+    "make_initial_configuration": "chute",
+    "run_chute": "chute",
+    "read_checkpoint": "chute",
+    "write_checkpoint": "chute",
+    "read_result": "chute",
+    "write_result": "chute",
+    "LammpsData": "lammps_io",
+    "read_data": "lammps_io",
+    "write_data": "lammps_io",
+    # coarse graining (issue 4)
+    "CoarseGraining": "coarse_graining",
+    "CoarseGrainingParams": "coarse_graining",
+    "Kernel": "coarse_graining",
+    "LUCY": "coarse_graining",
+    "HEAVISIDE": "coarse_graining",
+    "get_kernel": "coarse_graining",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dem_reference' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # cache: later accesses skip __getattr__
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

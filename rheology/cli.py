@@ -152,10 +152,10 @@ def _register_calibrate(subparsers) -> None:
                         help="coarse-graining width w to calibrate on (default 1.0)")
     parser.add_argument("--output", default="chute-calibrate",
                         help="output directory (default ./chute-calibrate)")
-    parser.add_argument("--base-margin", type=float, default=2.0,
-                        help="bulk starts 2w + this above the base (d, default 2)")
-    parser.add_argument("--surface-margin", type=float, default=2.0,
-                        help="bulk ends 2w + this below the surface (d, default 2)")
+    parser.add_argument("--base-margin", type=float, default=1.0,
+                        help="bulk starts 2w + this above the base (d, default 1)")
+    parser.add_argument("--surface-margin", type=float, default=1.0,
+                        help="bulk ends 2w + this below the surface (d, default 1)")
     parser.add_argument("--tolerance", type=float, default=0.10,
                         help="admissible relative deviation of I from its bulk value (0.10)")
     parser.add_argument("--allow-unsteady", action="store_true",

@@ -121,7 +121,7 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "momentum_flux": FieldSpec((3, 3), _STRESS, "sum m v v W, time averaged (Eq 10c before "
                                                 "subtracting rho V V)"),
     "pressure": FieldSpec((), _STRESS, "pressure p = tr(stress)/3 (Eq 10b)"),
-    "traction": FieldSpec((3,), f"{_STRESS} d^-1", "boundary interaction force density t (Eq 12)"),
+    "traction": FieldSpec((3,), "m g d^-3", "boundary interaction force density t (Eq 12)"),
     "granular_temperature": FieldSpec((), "g d", "T_g = tr(sigma^k)/(3 rho) (Eq 14)"),
     "reduced_granular_temperature": FieldSpec(
         (), "g d", "T'_g = (sigma^k'_xx + sigma^k_yy + sigma^k_zz)/(3 rho) (Sec. V A)"),
@@ -131,8 +131,8 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "shear_rate": FieldSpec((), _RATE, "gamma_dot = dV_x/dz; DEM: centred differences (Eq 38)"),
     "shear_rate_analytic": FieldSpec(
         (), _RATE, "dV_x/dz from the kernel's analytic derivative, (rho dj_x/dz - j_x drho/dz)/rho^2"),
-    "density_gradient": FieldSpec((), f"{_DENSITY} d^-1", "d rho/dz from the kernel derivative"),
-    "momentum_density_gradient": FieldSpec((3,), f"{_DENSITY} {_VELOCITY} d^-1",
+    "density_gradient": FieldSpec((), "m d^-4", "d rho/dz from the kernel derivative"),
+    "momentum_density_gradient": FieldSpec((3,), f"m d^-4 {_VELOCITY}",
                                            "dj/dz from the kernel derivative"),
     "inertial_number": FieldSpec((), _NONE, "I = gamma_dot d sqrt(rho_p/p) (Eq 1)"),
     **_descriptor_specs(),

@@ -1,0 +1,223 @@
+"""Throughput of our DEM against LAMMPS ``gran/hooke/history`` on the identical developed chute.
+
+For each case (box, N) the script
+
+1. builds the chute with the shared modules (rough base :mod:`dem_reference.base`, random
+   insertion :func:`dem_reference.chute.make_initial_configuration`, seed 0, θ = 24°),
+2. develops the flow with our DEM for ``--develop`` time units so that the contact numbers
+   are those of a flowing dense layer (contacts per particle are printed; the loose state
+   right after insertion would flatter every code), and caches that configuration,
+3. writes exactly that configuration (positions, velocities, angular velocities) to a LAMMPS
+   data file (:func:`dem_reference.lammps_io.write_data`) and runs LAMMPS on 1 and 2 MPI ranks
+   (``lmp``, ``mpirun``), and our DEM on 1 and 2 threads, each for the same number of steps
+   from that configuration, median of ``--repeats`` runs, and
+4. prints flowing-particle-steps per second of each and the ratios.
+
+LAMMPS set-up: ``atom_style sphere``, ``pair_style gran/hooke/history k_n k_t γ_n γ_t μ_c 1``
+with the paper's γ_t = γ_n (``NULL`` would mean γ_n/2), ``fix nve/sphere`` on the flow,
+``fix freeze`` on the base (m_eff = m for base contacts, as ours), ``fix gravity`` along
+(sin θ, 0, −cos θ), the same Δt, ``neighbor 0.2 bin``, ``comm_modify vel yes``, periodic x, y
+and shrink-wrapped z. LAMMPS's time is its "Loop time" (set-up excluded); ours is the
+wall time of ``DEMSystem.run`` after compilation.
+
+Run without ``lmp`` it measures ours only and says LAMMPS is missing.
+
+    python benchmarks/dem_vs_lammps.py                       # N = 600, 2000, 6000 (+ 8000 ours)
+    python benchmarks/dem_vs_lammps.py --cases 2000 --develop 20 --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dem_reference.chute import ChuteParams, make_initial_configuration
+from dem_reference.lammps_io import write_data
+from dem_reference.system import DEMSystem
+
+THETA_DEG = 24.0
+CASES = {  # N -> box
+    600: (10.0, 5.0),
+    2000: (20.0, 10.0),
+    6000: (20.0, 10.0),
+    8000: (20.0, 10.0),
+}
+CACHE = Path(__file__).resolve().parent / ".cache"
+
+
+def developed_configuration(n: int, develop_time: float, n_threads: int) -> dict:
+    """Base + flow state after ``develop_time`` of flow at θ = 24° (cached as .npz)."""
+    box = CASES[n]
+    CACHE.mkdir(exist_ok=True)
+    path = CACHE / f"developed_N{n}_{box[0]:g}x{box[1]:g}_t{develop_time:g}.npz"
+    if path.exists():
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    params = ChuteParams(theta_deg=THETA_DEG, n_flow=n, box=box, seed=0)
+    config = make_initial_configuration(params)
+    system = DEMSystem(config.flow_positions, config.base_positions, box, params.gravity, params=params.contact,
+                       time_step=params.resolved_time_step, skin=params.skin, n_threads=n_threads)
+    steps = params.steps(develop_time)
+    t0 = time.perf_counter()
+    chunk = max(1, params.steps(5.0))
+    done = 0
+    while done < steps:
+        k = min(chunk, steps - done)
+        system.run(k)
+        done += k
+        ff, fb = system.contact_count()
+        print(f"  developing N={n}: t = {system.time:7.1f} / {develop_time:g}, contacts/particle {(ff + fb) / n:.2f}, "
+              f"mean v_x {system.velocities[:, 0].mean():.2f}", file=sys.stderr, flush=True)
+    snap = system.snapshot()
+    state = {
+        "flow_positions": snap.positions, "flow_velocities": snap.velocities,
+        "flow_angular_velocities": snap.angular_velocities, "base_positions": np.asarray(system.base_positions),
+        "box": np.array(box), "time_step": np.array(params.resolved_time_step),
+        "develop_wall_time": np.array(time.perf_counter() - t0),
+    }
+    fd, tmp = tempfile.mkstemp(dir=CACHE, suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, **state)
+    os.replace(tmp, path)
+    return state
+
+
+def contacts_per_particle(state: dict) -> float:
+    system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
+                       ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]), n_threads=1)
+    ff, fb = system.contact_count()
+    return (ff + fb) / len(state["flow_positions"])
+
+
+def time_ours(state: dict, steps: int, n_threads: int, repeats: int) -> list[float]:
+    """Wall times of ``repeats`` runs of ``steps`` steps from the developed state."""
+    gravity = ChuteParams(theta_deg=THETA_DEG).gravity
+    times = []
+    for _ in range(repeats + 1):  # the first run only compiles / warms up
+        system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]), gravity,
+                           time_step=float(state["time_step"]), velocities=state["flow_velocities"],
+                           angular_velocities=state["flow_angular_velocities"], n_threads=n_threads)
+        system.run(1)
+        t0 = time.perf_counter()
+        system.run(steps)
+        times.append(time.perf_counter() - t0)
+    return times[1:]
+
+
+LAMMPS_INPUT = """\
+units           lj
+atom_style      sphere
+dimension       3
+boundary        p p m
+comm_modify     vel yes
+newton          on
+read_data       {data}
+group           flow type 1
+group           base type 2
+pair_style      gran/hooke/history {kn!r} {kt!r} {gn!r} {gt!r} {mu!r} 1
+pair_coeff      * *
+neighbor        {skin!r} bin
+neigh_modify    delay 0 every 1 check yes
+timestep        {dt!r}
+fix             integrate flow nve/sphere
+fix             frozen base freeze
+fix             gravity flow gravity 1.0 vector {gx!r} {gy!r} {gz!r}
+thermo          0
+run             {steps}
+"""
+
+
+def time_lammps(state: dict, steps: int, ranks: int, repeats: int, workdir: Path) -> list[float] | None:
+    """LAMMPS "Loop time" of ``repeats`` runs, or None if ``lmp`` (or mpirun for ranks > 1) is missing."""
+    lmp = shutil.which("lmp")
+    if lmp is None:
+        return None
+    if ranks > 1 and shutil.which("mpirun") is None:
+        return None
+    p = ChuteParams(theta_deg=THETA_DEG).contact
+    g = ChuteParams(theta_deg=THETA_DEG).gravity
+    data = workdir / "config.data"
+    write_data(data, state["flow_positions"], state["base_positions"], tuple(state["box"]),
+               flow_velocities=state["flow_velocities"], flow_angular_velocities=state["flow_angular_velocities"])
+    script = workdir / "in.bench"
+    script.write_text(LAMMPS_INPUT.format(
+        data=data, kn=p.normal_stiffness, kt=p.tangential_stiffness, gn=p.normal_damping, gt=p.tangential_damping,
+        mu=p.friction_coefficient, skin=0.2, dt=float(state["time_step"]), gx=float(g[0]), gy=float(g[1]), gz=float(g[2]),
+        steps=steps,
+    ))
+    cmd = [lmp, "-in", str(script), "-log", "none", "-screen", str(workdir / "screen.txt")]
+    if ranks > 1:
+        root = ["--allow-run-as-root"] if hasattr(os, "geteuid") and os.geteuid() == 0 else []
+        cmd = ["mpirun", *root, "-np", str(ranks)] + cmd
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    times = []
+    for _ in range(repeats):
+        done = subprocess.run(cmd, cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if done.returncode != 0:
+            screen = workdir / "screen.txt"
+            tail = screen.read_text()[-2000:] if screen.exists() else ""
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}\n{tail}")
+        text = (workdir / "screen.txt").read_text()
+        match = re.search(r"Loop time of ([0-9.eE+-]+) on (\d+) procs for (\d+) steps", text)
+        if match is None:
+            raise RuntimeError(f"could not find the LAMMPS loop time in {workdir / 'screen.txt'}")
+        times.append(float(match.group(1)))
+    return times
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, nargs="+", default=[600, 2000, 6000, 8000], choices=sorted(CASES))
+    parser.add_argument("--develop", type=float, default=40.0, help="flow development time before timing")
+    parser.add_argument("--particle-steps", type=float, default=3e7,
+                        help="steps per timed run = this / N (same for every code)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-lammps-above", type=int, default=6000, help="skip LAMMPS for larger N")
+    parser.add_argument("--develop-only", action="store_true", help="only build and cache the developed flows")
+    args = parser.parse_args(argv)
+    lmp = shutil.which("lmp")
+    if lmp is None:
+        print("LAMMPS (lmp) is missing: measuring our DEM only.")
+    elif shutil.which("mpirun") is None:
+        print("mpirun is missing: LAMMPS on 1 rank only.")
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    print(f"{'N':>5} {'box':>7} {'c/p':>5} {'steps':>6} | {'ours 1T':>8} {'ours 2T':>8} | {'lmp 1R':>8} {'lmp 2R':>8} "
+          f"| 1T/1R  2T/1R  2T/2R   [M particle-steps/s, median of {args.repeats}]")
+    if args.develop_only:
+        for n in args.cases:
+            developed_configuration(n, args.develop, n_threads=1)
+        return 0
+    for n in args.cases:
+        state = developed_configuration(n, args.develop, n_threads=1)
+        cpp = contacts_per_particle(state)
+        steps = max(200, int(args.particle_steps / n))
+        rate = {}
+        for threads in (1, 2):
+            rate[f"ours{threads}"] = n * steps / statistics.median(time_ours(state, steps, threads, args.repeats)) / 1e6
+        for ranks in (1, 2):
+            t = None
+            if n <= args.no_lammps_above:
+                with tempfile.TemporaryDirectory() as tmp:
+                    t = time_lammps(state, steps, ranks, args.repeats, Path(tmp))
+            rate[f"lmp{ranks}"] = math.nan if t is None else n * steps / statistics.median(t) / 1e6
+        box = CASES[n]
+        print(f"{n:>5} {box[0]:g}x{box[1]:g}".ljust(13) + f" {cpp:5.2f} {steps:>6} | {rate['ours1']:8.2f} "
+              f"{rate['ours2']:8.2f} | {rate['lmp1']:8.2f} {rate['lmp2']:8.2f} | {rate['ours1'] / rate['lmp1']:5.2f} "
+              f"{rate['ours2'] / rate['lmp1']:5.2f} {rate['ours2'] / rate['lmp2']:5.2f}", flush=True)
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,434 @@
+"""`CoarseGraining`: streaming, time-averaged depth profiles from DEM snapshots (Eq 32).
+
+freud-style: configure once, then ``accumulate`` snapshots (or ``compute`` one), read the
+result with ``profiles()``. Implements the ``SnapshotAccumulator`` protocol of
+``docs/architecture.md`` (``accumulate``, ``get_state``, ``set_state``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from typing import Any, Mapping
+
+import numba
+import numpy as np
+
+from . import moments as mo
+from .fields import profile_fields
+from .kernels import SMALL_SEGMENT, get_kernel
+
+__all__ = ["CoarseGrainingParams", "CoarseGraining"]
+
+_MAX_SUBDIVISION = 64
+
+
+@contextmanager
+def _threads(n: int):
+    """Run numba parallel regions with ``n`` threads, restoring the previous setting."""
+    previous = numba.get_num_threads()
+    numba.set_num_threads(n)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
+
+
+def _positive(name: str, value) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class CoarseGrainingParams:
+    """Configuration of the coarse graining (paper Sec. V: Δz = 0.05, w = 0.05 and 1).
+
+    Parameters
+    ----------
+    box : tuple of float
+        (l_x, l_y) of the periodic box, > 0.
+    z_min, z_max : float
+        Grid z_min, z_min + dz, ..., up to z_max (z_max − z_min a multiple of dz).
+    dz : float
+        Grid spacing Δz (paper: 0.05).
+    widths : tuple of float
+        Coarse-graining widths w (paper: 0.05 and 1); each range c = 2w must be a multiple
+        of dz/q for some integer q ≤ 64 (the moment bin size).
+    kernel : str
+        ``"lucy"`` (Eq 5) or ``"heaviside"``.
+    mass, diameter : float
+        Particle mass m and diameter d (paper: 1, 1).
+    theta : float or None
+        Inclination in radians (recorded in the provenance only).
+    """
+
+    box: tuple[float, float]
+    z_min: float
+    z_max: float
+    dz: float = 0.05
+    widths: tuple[float, ...] = (0.05, 1.0)
+    kernel: str = "lucy"
+    mass: float = 1.0
+    diameter: float = 1.0
+    theta: float | None = None
+
+    def __post_init__(self):
+        try:
+            box = tuple(float(v) for v in self.box)
+        except (TypeError, ValueError):
+            raise ValueError(f"box must be (lx, ly), got {self.box!r}") from None
+        if len(box) != 2:
+            raise ValueError(f"box must be (lx, ly) with 2 entries, got {self.box!r}")
+        box = (_positive("box lx", box[0]), _positive("box ly", box[1]))
+        object.__setattr__(self, "box", box)
+        for name in ("z_min", "z_max"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if not self.z_max > self.z_min:
+            raise ValueError(f"z_max must exceed z_min, got z_min={self.z_min}, z_max={self.z_max}")
+        dz = _positive("dz", self.dz)
+        object.__setattr__(self, "dz", dz)
+        steps = (self.z_max - self.z_min) / dz
+        if abs(steps - round(steps)) > 1e-6:
+            raise ValueError(f"z_max - z_min = {self.z_max - self.z_min:g} must be a multiple of "
+                             f"dz = {dz:g}")
+        widths = np.atleast_1d(np.asarray(self.widths, dtype=float))
+        if widths.ndim != 1 or widths.size == 0:
+            raise ValueError(f"widths must be a non-empty sequence, got {self.widths!r}")
+        widths = tuple(_positive("width w", w) for w in widths)
+        if len(set(widths)) != len(widths):
+            raise ValueError(f"widths must be distinct, got {widths}")
+        object.__setattr__(self, "widths", widths)
+        kernel = get_kernel(self.kernel)
+        object.__setattr__(self, "kernel", kernel.name)
+        object.__setattr__(self, "mass", _positive("mass", self.mass))
+        object.__setattr__(self, "diameter", _positive("diameter", self.diameter))
+        if self.theta is not None:
+            theta = float(self.theta)
+            if not (math.isfinite(theta) and abs(theta) < math.pi / 2):
+                raise ValueError(f"theta must be in radians, |theta| < pi/2, got {self.theta!r}")
+            object.__setattr__(self, "theta", theta)
+        self.subdivision  # validates commensurability
+
+    @property
+    def subdivision(self) -> int:
+        """q: moment bins of size dz/q hold every range c = 2w as an integer number of bins."""
+        kernel = get_kernel(self.kernel)
+        for q in range(1, _MAX_SUBDIVISION + 1):
+            ratios = [kernel.cutoff(w) * q / self.dz for w in self.widths]
+            if all(abs(r - round(r)) < 1e-6 * max(r, 1.0) and round(r) >= 1 for r in ratios):
+                return q
+        raise ValueError(
+            f"coarse-graining ranges c = 2w for widths {self.widths} are not commensurate with "
+            f"dz = {self.dz:g}: each 2w must be a multiple of dz/q for an integer q <= "
+            f"{_MAX_SUBDIVISION} (e.g. w = 0.05, 0.0025, 0.5, 1 with dz = 0.05)")
+
+    @property
+    def z(self) -> np.ndarray:
+        """Grid heights, shape (n,)."""
+        n = int(round((self.z_max - self.z_min) / self.dz)) + 1
+        return self.z_min + self.dz * np.arange(n)
+
+
+class CoarseGraining:
+    """Laterally and time-averaged coarse graining of flow particles and contacts.
+
+    Parameters
+    ----------
+    box, z_min, z_max, dz, widths, kernel, mass, diameter, theta
+        See :class:`CoarseGrainingParams`.
+    descriptors : bool
+        Add the objective descriptors of σ, σ^c, σ^k and F (``rheology.tensors``).
+    n_threads : int
+        numba threads (and moment buffer slots). Default 1: single-threaded kernels; the
+        per-snapshot work is small (~1 ms for N = 2000) and two-thread parallel regions
+        cost more than they save on a loaded machine (``docs/performance.md``).
+
+    Notes
+    -----
+    Cost per snapshot O(N + M) (adds 8 polynomial moments per particle and contact end
+    point into z bins, whatever the widths); ``profiles()`` then costs
+    O(n_grid × c/b) per width. Threads: the moment buffers have one slot per numba thread at
+    construction; each thread owns fixed index ranges, so results are reproducible for a
+    given thread count.
+
+    Examples
+    --------
+    >>> cg = CoarseGraining(box=(20, 10), z_min=-2, z_max=40)     # doctest: +SKIP
+    >>> for snap in snapshots: cg.accumulate(snap)               # doctest: +SKIP
+    >>> cg.profiles(provenance={"seed": 1}).write("profiles.h5") # doctest: +SKIP
+    """
+
+    def __init__(self, box, z_min, z_max, dz=0.05, widths=(0.05, 1.0), kernel="lucy",
+                 mass=1.0, diameter=1.0, theta=None, descriptors=True, n_threads=1):
+        self.params = CoarseGrainingParams(box=box, z_min=z_min, z_max=z_max, dz=dz,
+                                           widths=widths, kernel=kernel, mass=mass,
+                                           diameter=diameter, theta=theta)
+        self.descriptors = bool(descriptors)
+        p = self.params
+        self._kernel = get_kernel(p.kernel)
+        q = p.subdivision
+        self._bin_size = p.dz / q
+        self._ranges = [int(round(self._kernel.cutoff(w) / self._bin_size)) for w in p.widths]
+        k_max = max(self._ranges)
+        self._z = p.z
+        # grid point 0 is the lower edge of bin k_max + 1, so bin 0 is below every support
+        self._grid_bins = (k_max + 1 + q * np.arange(self._z.size)).astype(np.int64)
+        self._z_lo = p.z_min - (k_max + 1) * self._bin_size
+        self._n_bins = int(self._grid_bins[-1] + k_max)
+        if n_threads is None:
+            n_threads = numba.get_num_threads()
+        if (not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool)
+                or not 1 <= n_threads <= numba.config.NUMBA_NUM_THREADS):
+            raise ValueError(f"n_threads must be an integer in [1, "
+                             f"{numba.config.NUMBA_NUM_THREADS}] (NUMBA_NUM_THREADS), "
+                             f"got {n_threads!r}")
+        self.n_threads = int(n_threads)
+        self._slots = self.n_threads
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Discard all accumulated snapshots."""
+        shape = (self._slots, self._n_bins)
+        self._w = np.zeros(shape + (mo.N_POWERS_W, mo.N_PARTICLE_QUANTITIES))
+        self._s = np.zeros(shape + (mo.N_POWERS_W, mo.N_CONTACT_QUANTITIES))
+        self._d2 = np.zeros(shape + (mo.N_POWERS_W, mo.N_CONTACT_QUANTITIES))
+        self._g_flow = np.zeros(shape + (mo.N_POWERS, mo.N_FLOW_CHARGES))
+        self._g_base = np.zeros(shape + (mo.N_POWERS, mo.N_CONTACT_QUANTITIES
+                                         - mo.N_FLOW_CHARGES))
+        self._steps = np.zeros((self._slots, self._n_bins, mo.N_CONTACT_QUANTITIES))
+        self._charges = np.zeros((self._slots, 0, mo.N_FLOW_CHARGES))  # per-particle scratch
+        self._n_snapshots = 0
+        self._time_first = math.nan
+        self._time_last = math.nan
+        self._n_particles = 0
+
+    @property
+    def n_snapshots(self) -> int:
+        """Number of snapshots accumulated so far."""
+        return self._n_snapshots
+
+    @property
+    def z(self) -> np.ndarray:
+        """Grid heights, shape (n,)."""
+        return self._z.copy()
+
+    def _config(self) -> str:
+        return json.dumps(asdict(self.params), sort_keys=True)
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Accumulated sums as a dict of arrays (for checkpoints; see ``set_state``)."""
+        return {
+            # bytes as uint8: every checkpoint writer (HDF5, npz) stores numeric arrays
+            "config": np.frombuffer(self._config().encode(), dtype=np.uint8).copy(),
+            "w_moments": self._w.sum(axis=0),
+            "s_moments": self._s.sum(axis=0),
+            "d2_moments": self._d2.sum(axis=0),
+            "g_flow_moments": self._g_flow.sum(axis=0),
+            "g_base_moments": self._g_base.sum(axis=0),
+            "steps": self._steps.sum(axis=0),
+            "n_snapshots": np.array(self._n_snapshots, dtype=np.int64),
+            "time_first": np.array(self._time_first),
+            "time_last": np.array(self._time_last),
+            "n_particles": np.array(self._n_particles, dtype=np.int64),
+        }
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore sums from ``get_state`` of an accumulator with the same configuration."""
+        required = ("config", "w_moments", "s_moments", "d2_moments", "g_flow_moments",
+                    "g_base_moments", "steps", "n_snapshots", "time_first", "time_last",
+                    "n_particles")
+        missing = [k for k in required if k not in state]
+        if missing:
+            raise ValueError(f"coarse-graining state is missing {missing}")
+        raw = np.asarray(state["config"])
+        config = (raw.astype(np.uint8).tobytes().decode() if raw.dtype.kind in "ui"
+                  else str(raw[()]))
+        if config != self._config():
+            raise ValueError("coarse-graining state was saved with a different configuration: "
+                             f"{config} != {self._config()}")
+        arrays = {}
+        for key, reference in (("w_moments", self._w), ("s_moments", self._s),
+                               ("d2_moments", self._d2),
+                               ("g_flow_moments", self._g_flow),
+                               ("g_base_moments", self._g_base), ("steps", self._steps)):
+            value = np.asarray(state[key], dtype=float)
+            if value.shape != reference.shape[1:]:
+                raise ValueError(f"coarse-graining state {key!r} has shape {value.shape}, "
+                                 f"expected {reference.shape[1:]}")
+            arrays[key] = value
+        self.reset()
+        for key, target in (("w_moments", self._w), ("s_moments", self._s),
+                            ("d2_moments", self._d2), ("g_flow_moments", self._g_flow),
+                            ("g_base_moments", self._g_base),
+                            ("steps", self._steps)):
+            target[0] = arrays[key]
+        self._n_snapshots = int(state["n_snapshots"])
+        self._time_first = float(state["time_first"])
+        self._time_last = float(state["time_last"])
+        self._n_particles = int(state["n_particles"])
+
+    # ------------------------------------------------------------ accumulation
+    def _check(self, snapshot):
+        p = self.params
+        try:
+            positions = np.asarray(snapshot.positions, dtype=float)
+            velocities = np.asarray(snapshot.velocities, dtype=float)
+            contacts = snapshot.contacts
+            ci = np.asarray(contacts.i)
+            cj = np.asarray(contacts.j)
+            is_base = np.asarray(contacts.is_base, dtype=bool)
+            force = np.asarray(contacts.force, dtype=float)
+            branch = np.asarray(contacts.branch, dtype=float)
+        except AttributeError as exc:
+            raise TypeError(f"accumulate expects a dem_reference Snapshot (positions, "
+                            f"velocities, contacts.i/is_base/force/branch): {exc}") from None
+        n = positions.shape[0] if positions.ndim == 2 else -1
+        if positions.ndim != 2 or positions.shape[1] != 3:
+            raise ValueError(f"snapshot positions must have shape (N, 3), got {positions.shape}")
+        if velocities.shape != positions.shape:
+            raise ValueError(f"snapshot velocities must have shape {positions.shape}, got "
+                             f"{velocities.shape}")
+        m = ci.shape[0] if ci.ndim == 1 else -1
+        if (ci.ndim != 1 or cj.shape != (m,) or is_base.shape != (m,) or force.shape != (m, 3)
+                or branch.shape != (m, 3)):
+            raise ValueError(f"snapshot contacts need i, j, is_base of shape (M,) and force, "
+                             f"branch of shape (M, 3); got {ci.shape}, {cj.shape}, "
+                             f"{is_base.shape}, {force.shape}, {branch.shape}")
+        ci = np.ascontiguousarray(ci, dtype=np.int64)
+        cj = np.ascontiguousarray(cj, dtype=np.int64)
+        positions, velocities, force, branch = (np.ascontiguousarray(a) for a in
+                                                (positions, velocities, force, branch))
+        is_base = np.ascontiguousarray(is_base)
+        code, index = mo.check_snapshot(positions, velocities, ci, cj, is_base, force, branch,
+                                        1e-9 * max(1.0, abs(self.params.z_min),
+                                                   abs(self.params.z_max)))
+        if code:
+            raise ValueError({
+                1: "snapshot positions/velocities contain NaN or inf (particle {index})",
+                2: "snapshot contact forces/branch vectors contain NaN or inf (contact {index})",
+                3: f"contacts.i must index flow particles 0..{n - 1} (contact {{index}})",
+                4: f"contacts.j of flow-flow contacts must index flow particles 0..{n - 1} "
+                   "(contact {index})",
+                5: "contacts.branch z must equal z_i - z_j for flow-flow contacts "
+                   "(branch = r_i - r_j; contact {index})",
+            }[code].format(index=index))
+        box = tuple(float(v) for v in getattr(snapshot, "box", p.box))
+        if len(box) != 2 or not all(math.isclose(a, b, rel_tol=1e-12)
+                                    for a, b in zip(box, p.box)):
+            raise ValueError(f"snapshot box {box} differs from the coarse-graining box {p.box}")
+        for name in ("mass", "diameter"):
+            value = float(getattr(snapshot, name, getattr(p, name)))
+            if not math.isclose(value, getattr(p, name), rel_tol=1e-12):
+                raise ValueError(f"snapshot {name} {value} differs from the coarse-graining "
+                                 f"{name} {getattr(p, name)}")
+        return (np.ascontiguousarray(positions[:, 2]), velocities, ci, cj, is_base, force,
+                branch)
+
+    def accumulate(self, snapshot) -> None:
+        """Add one snapshot to the time average (Eq 32), for all widths at once.
+
+        Parameters
+        ----------
+        snapshot : dem_reference.snapshot.Snapshot
+            Flow particles and their contacts (each physical contact once; forces on the
+            flow particle ``i``).
+        """
+        z, velocity, ci, cj, is_base, force, branch = self._check(snapshot)
+        p = self.params
+        if self._charges.shape[1] != z.size:
+            self._charges = np.zeros((self._slots, z.size, mo.N_FLOW_CHARGES))
+        args = (z, velocity, p.mass, ci, cj, is_base, force, branch,
+                math.pi * p.diameter**3 / 6, self._z_lo, 1.0 / self._bin_size,
+                SMALL_SEGMENT * self._kernel.cutoff(min(p.widths)), self._charges,
+                self._w, self._s, self._d2, self._g_flow, self._g_base, self._steps)
+        if self.n_threads == 1:
+            mo.accumulate_snapshot_serial(*args)
+        else:
+            with _threads(self.n_threads):
+                mo.accumulate_snapshot(*args)
+        time = float(getattr(snapshot, "time", math.nan))
+        if self._n_snapshots == 0:
+            self._time_first = time
+        self._time_last = time
+        self._n_snapshots += 1
+        self._n_particles = z.size
+
+    # ---------------------------------------------------------------- results
+    def fields(self, width: float) -> dict[str, np.ndarray]:
+        """All profile fields of one accumulated width (see ``fields.profile_fields``)."""
+        if self._n_snapshots == 0:
+            raise ValueError("no snapshot accumulated yet: call accumulate(snapshot) first")
+        matches = [k for k, w in enumerate(self.params.widths)
+                   if abs(w - width) <= 1e-12 * max(w, 1.0)]
+        if not matches:
+            raise ValueError(f"width {width!r} was not configured; widths: {self.params.widths}")
+        p = self.params
+        w = p.widths[matches[0]]
+        with _threads(self.n_threads):
+            return profile_fields(
+                kernel=self._kernel, width=w, bin_size=self._bin_size,
+                grid_bins=self._grid_bins, z=self._z, w_moments=self._w.sum(axis=0),
+                s_moments=self._s.sum(axis=0), d2_moments=self._d2.sum(axis=0),
+                g_moments=np.concatenate([self._g_flow.sum(axis=0), self._g_base.sum(axis=0)],
+                                         axis=2),
+                steps=self._steps.sum(axis=0), area=p.box[0] * p.box[1],
+                n_snapshots=self._n_snapshots, mass=p.mass, diameter=p.diameter,
+                descriptors=self.descriptors, parallel=self.n_threads > 1)
+
+    def provenance(self) -> dict[str, Any]:
+        """What the profiles were computed from (root attributes of the profiles file)."""
+        p = self.params
+        interval = ((self._time_last - self._time_first) / (self._n_snapshots - 1)
+                    if self._n_snapshots > 1 else math.nan)
+        out = {
+            "coarse_graining_kernel": p.kernel,
+            "coarse_graining_widths": np.asarray(p.widths),
+            "dz": p.dz,
+            "z_range": np.array([p.z_min, p.z_max]),
+            "box": np.asarray(p.box),
+            "particle_mass": p.mass,
+            "particle_diameter": p.diameter,
+            "N": self._n_particles,
+            "n_snapshots": self._n_snapshots,
+            "time_first": self._time_first,
+            "time_last": self._time_last,
+            "snapshot_interval": interval,
+            "averaging_window": self._time_last - self._time_first,
+            "kinetic_stress_definition": "<sum m v v W1>/A - <j><j>/<rho> (mean V at z)",
+        }
+        if p.theta is not None:
+            out["theta"] = p.theta
+            out["theta_deg"] = math.degrees(p.theta)
+        return out
+
+    def profiles(self, provenance: Mapping[str, Any] | None = None):
+        """The accumulated profiles as ``rheology.profiles.Profiles`` (one set per width).
+
+        Parameters
+        ----------
+        provenance : mapping, optional
+            Extra root attributes (seed, θ, package version, ...); override the defaults.
+        """
+        from rheology.profiles import Profiles, ProfileSet
+
+        sets = [ProfileSet(self.fields(w), width=w) for w in self.params.widths]
+        return Profiles(sets, provenance={**self.provenance(), **dict(provenance or {})},
+                        source="dem-coarse-graining")
+
+    def compute(self, snapshot, provenance: Mapping[str, Any] | None = None):
+        """Profiles of a single snapshot (does not touch this object's accumulated state)."""
+        single = CoarseGraining(**asdict(self.params), descriptors=self.descriptors,
+                                n_threads=self.n_threads)
+        single.accumulate(snapshot)
+        return single.profiles(provenance)

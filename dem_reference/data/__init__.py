@@ -1,0 +1,1 @@
+"""Package data of ``dem_reference`` (a package so that setuptools ships its files)."""

@@ -1,0 +1,280 @@
+"""The shipped reference DEM dataset: its definition, where it lives, how to regenerate it.
+
+The dataset is a handful of steady chute flows of this project's own DEM with the paper's
+contact parameters (Sec. II: k_n = 2·10^5, γ_n = 50, k_t = 2/7 k_n, γ_t = γ_n, μ_c = 0.5,
+Δt = t_c/50), coarse grained at w = 0.05 and w = 1 (Δz = 0.05) and stored as small HDF5
+profile files (``rheology.profiles`` schema) in ``dem_reference/data/reference/``. It is what
+``chute compare`` uses when it is given no files. ``chute dem --reference`` regenerates it
+(:func:`run_reference`): the runs are deterministic for their seeds with one numba thread
+per run, so the regenerated numbers equal the shipped ones (only the ``created`` and
+wall-time attributes differ).
+
+Choice of the runs (see ``docs/validation.md``): a 10 × 5 box with N = 600 flowing particles,
+h ≈ 10.8 d at ν ≈ 0.58 (the size of the paper's N = 2000 runs in its 20 × 10 box, ~2 × fewer
+particles than the smallest runs of its Figs 10–11). By Eq 2 (θ1_stop = 17.6°,
+θ2_stop = 32.3°, A = 3.84) the stopping angle of that height is θ_stop(10.8) ≈ 21.8°, and
+flows accelerate above θ_acc ≈ 29°. Inclinations 24°, 25.5°, 27° and 28° span the upper
+steady range, I ≈ 0.14–0.35: closer to θ_stop this small system flows intermittently (a
+23° trial run fluctuated by 14% rms in its mean velocity and kept decelerating). The compute
+budget (≤ 30 min of wall time on 2 shared cores: two runs in parallel, one numba thread
+each, ~1.4 s per time unit) sets the rest:
+
+- the start is the seeded random insertion with a Bagnold-shaped down-slope velocity whose
+  depth average is Pouliquen's flow rule ū = β √(g h cos θ) h/h_stop(θ), with h_stop from
+  Eq 2 and β = 0.17 (what a 24.5° trial run gave): it only shortens the transient;
+- the run's steady-state detector (``dem_reference.chute``, defaults: relative drifts of
+  kinetic energy and mean velocity below max(5%, 2 standard errors) with the standard
+  errors corrected for autocorrelation) looks at a ``STEADY_WINDOW`` = 100 time-unit window:
+  in this small box the kinetic energy per particle fluctuates by ~10% rms with a
+  correlation time of ~16 time units (measured on a 24.5° trial run), so a fixed 5%
+  tolerance alone would reject steady flows by chance;
+- the averaging window is ``AVERAGING_TIME`` = 150 time units with a snapshot every
+  ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
+  which the noise of the profiles reflects; stationarity over the window is checked again
+  from block averages of the mean velocity (first half vs second half, provenance attributes
+  ``stationarity_*``).
+
+Shipped files keep the fields the calibration and the comparison use, plus the contact and
+kinetic stress, fabric, traction and temperatures (:data:`REFERENCE_FIELDS`); the derived
+objective descriptors of σ^c, σ^k and F and the raw moments are dropped to keep each file a
+few hundred kB (they are recomputed from the tensors by ``rheology.tensors.decompose``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+__all__ = [
+    "REFERENCE_BOX",
+    "REFERENCE_N_FLOW",
+    "REFERENCE_THETAS_DEG",
+    "AVERAGING_TIME",
+    "SNAPSHOT_INTERVAL",
+    "REFERENCE_FIELDS",
+    "ReferenceRun",
+    "REFERENCE_RUNS",
+    "reference_directory",
+    "reference_files",
+    "run_reference",
+    "slim_profiles",
+    "stopping_height",
+    "stopping_angle_deg",
+    "start_velocity_scale",
+    "stationarity",
+]
+
+REFERENCE_BOX = (10.0, 5.0)
+REFERENCE_N_FLOW = 600
+REFERENCE_THETAS_DEG = (25.0, 26.0, 27.0, 28.0)
+#: Averaging window after the steady detection (time units; paper: 500).
+AVERAGING_TIME = 150.0
+#: Time between coarse-grained snapshots (paper: t_c/2 = 0.0025).
+SNAPSHOT_INTERVAL = 0.05
+#: Detector window (time units), its drift tolerance, and the longest wait for a steady state.
+STEADY_WINDOW = 200.0
+MAX_TIME = 700.0
+#: β of the flow rule ū = β √(g h cos θ) h/h_stop(θ) that sets the initial mean velocity.
+FLOW_RULE_BETA = 0.15
+#: Eq 2 of the paper.
+THETA1_STOP_DEG, THETA2_STOP_DEG, A_STOP = 17.6, 32.3, 3.84
+#: Volume fraction used for the flow height h in the start-up estimate.
+START_VOLUME_FRACTION = 0.55
+#: Seed of every reference run (base and insertion).
+SEED = 2013
+
+#: Fields kept in the shipped files.
+REFERENCE_FIELDS = (
+    "z", "density", "volume_fraction", "momentum_density", "velocity",
+    "stress", "contact_stress", "kinetic_stress", "reduced_kinetic_stress", "fabric",
+    "traction", "pressure", "granular_temperature", "reduced_granular_temperature",
+    "coordination_number", "shear_rate", "inertial_number",
+    "stress_pressure", "stress_deviatoric_ratio", "stress_eigenvalue_ratio",
+    "stress_orientation", "stress_lag_angle",
+)
+
+
+@dataclass(frozen=True)
+class ReferenceRun:
+    """One run of the reference dataset: a name (file stem) and its ChuteParams."""
+
+    name: str
+    params: object
+
+
+def _params(theta_deg: float):
+    from .chute import ChuteParams
+
+    return ChuteParams(theta_deg=theta_deg, n_flow=REFERENCE_N_FLOW, box=REFERENCE_BOX,
+                       seed=SEED, max_time=MAX_TIME, averaging_time=AVERAGING_TIME,
+                       snapshot_interval=SNAPSHOT_INTERVAL, steady_window=STEADY_WINDOW,
+                       n_threads=1)
+
+
+def reference_runs() -> tuple[ReferenceRun, ...]:
+    """The definition of the dataset (built lazily: ChuteParams imports the DEM package)."""
+    return tuple(ReferenceRun(f"reference_theta{theta:g}", _params(theta))
+                 for theta in REFERENCE_THETAS_DEG)
+
+
+def __getattr__(name):  # REFERENCE_RUNS without importing the DEM at module import
+    if name == "REFERENCE_RUNS":
+        return reference_runs()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def stopping_height(theta_deg: float) -> float:
+    """h_stop(θ) (d) from Eq 2: the inverse of tan θ_stop(h); inf at or below θ1_stop."""
+    t1 = math.tan(math.radians(THETA1_STOP_DEG))
+    t2 = math.tan(math.radians(THETA2_STOP_DEG))
+    t = math.tan(math.radians(theta_deg))
+    if t <= t1:
+        return math.inf
+    return A_STOP * ((t2 - t1) / (t - t1) - 1.0)
+
+
+def stopping_angle_deg(height: float) -> float:
+    """θ_stop(h) in degrees, Eq 2."""
+    t1 = math.tan(math.radians(THETA1_STOP_DEG))
+    t2 = math.tan(math.radians(THETA2_STOP_DEG))
+    return math.degrees(math.atan(t1 + (t2 - t1) / (height / A_STOP + 1.0)))
+
+
+def start_velocity_scale(params) -> float:
+    """Factor on the μ(I) Bagnold start profile that gives the flow-rule mean velocity.
+
+    Bagnold depth average: 0.4 I √(ν cos θ) h^{3/2} (μ(I) with the paper's Eq 41); flow rule:
+    β √(h cos θ) h/h_stop(θ) (g = 1).
+    """
+    from rheology import MuIRheology
+
+    lx, ly = params.box
+    nu = START_VOLUME_FRACTION
+    h = params.n_flow * math.pi / 6.0 / (nu * lx * ly)
+    cos = math.cos(params.theta)
+    inertial = float(MuIRheology().inertial_number(math.tan(params.theta)))
+    bagnold = 0.4 * inertial * math.sqrt(nu * cos) * h ** 1.5
+    rule = FLOW_RULE_BETA * math.sqrt(h * cos) * h / stopping_height(params.theta_deg)
+    return rule / bagnold if bagnold > 0 else 0.0
+
+
+def stationarity(result) -> dict[str, float]:
+    """Block-average check of the averaging window from the run's detector samples.
+
+    The mean velocity u(t) over the averaging window is split into two halves; returns their
+    means, the standard error of the difference from block averages (blocks of 20 time units,
+    longer than the correlation time) and the difference in units of that error.
+    """
+    import numpy as np
+
+    t0, t1 = result.averaging_window
+    inside = (result.time >= t0) & (result.time <= t1)
+    t, u = result.time[inside], result.mean_velocity_x[inside]
+    middle = 0.5 * (t0 + t1)
+    halves = [u[t < middle], u[t >= middle]]
+    block = 20.0
+    errors = []
+    for part, (a, b) in zip(halves, ((t0, middle), (middle, t1))):
+        tt = t[(t >= a) & (t < b)] if b != t1 else t[(t >= a) & (t <= b)]
+        index = ((tt - a) // block).astype(int)
+        means = np.array([part[index == k].mean() for k in np.unique(index)])
+        errors.append(means.std(ddof=1) / math.sqrt(means.size) if means.size > 1 else math.nan)
+    difference = float(halves[1].mean() - halves[0].mean())
+    error = float(math.hypot(*errors))
+    return {"stationarity_u_first_half": float(halves[0].mean()),
+            "stationarity_u_second_half": float(halves[1].mean()),
+            "stationarity_difference_error": error,
+            "stationarity_difference_sigma": difference / error if error > 0 else math.nan}
+
+
+def reference_directory() -> Path:
+    """``dem_reference/data/reference`` inside the installed package."""
+    from importlib import resources
+
+    return Path(str(resources.files("dem_reference") / "data" / "reference"))
+
+
+def reference_files(directory: str | os.PathLike | None = None) -> list[Path]:
+    """The shipped reference profile files, sorted by name.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the directory holds no ``reference_theta*.h5`` (the dataset was not shipped or
+        not generated yet): regenerate it with ``chute dem --reference``.
+    """
+    folder = reference_directory() if directory is None else Path(directory)
+    files = sorted(folder.glob("reference_theta*.h5"))
+    if not files:
+        raise FileNotFoundError(
+            f"no reference profiles (reference_theta*.h5) in {folder}; regenerate the dataset "
+            "with `chute dem --reference` (about 30 min on 2 cores)")
+    return files
+
+
+def slim_profiles(profiles, fields: Sequence[str] = REFERENCE_FIELDS):
+    """A copy of ``profiles`` keeping only ``fields`` (those present) in every set."""
+    from rheology.profiles import Profiles, ProfileSet
+
+    sets = []
+    for profile_set in profiles:
+        kept = {k: profile_set[k] for k in fields if k in profile_set}
+        sets.append(ProfileSet(kept, width=profile_set.width, name=profile_set.name,
+                               units={k: profile_set.units_of(k) for k in kept}))
+    return Profiles(sets, provenance=profiles.provenance, source=profiles.source)
+
+
+def run_reference(directory: str | os.PathLike | None = None,
+                  work_directory: str | os.PathLike = "chute-reference-work",
+                  workers: int = 1, scheduler=None, progress: bool = True):
+    """Run the reference dataset and write its profile files.
+
+    Parameters
+    ----------
+    directory : path, optional
+        Where the slim profile files go; default :func:`reference_directory` (the package).
+    work_directory : path
+        Checkpoints and full-size profiles of the runs (resumable: rerun the same command).
+    workers : int
+        Local processes (2 on the project's 2-core machines).
+    scheduler : str or distributed.Client, optional
+        Dask scheduler instead of local processes.
+    progress : bool
+
+    Returns
+    -------
+    list of SweepOutcome
+        One per run; runs that did not become steady produce no file.
+    """
+    from rheology.profiles import Profiles
+
+    from .sweep import SweepTask, run_sweep
+
+    target = reference_directory() if directory is None else Path(directory)
+    target.mkdir(parents=True, exist_ok=True)
+    tasks = [SweepTask(run.params, run.name, os.fspath(work_directory), threads_per_task=1,
+                       checkpoint_every=25.0, progress=progress and workers == 1,
+                       bagnold_velocity_scale=start_velocity_scale(run.params),
+                       extra_provenance={"dataset": "dem_reference.reference",
+                                         "regenerate": "chute dem --reference"})
+             for run in reference_runs()]
+    outcomes = run_sweep(tasks, workers=workers, scheduler=scheduler, progress=progress)
+    written = []
+    for outcome in outcomes:
+        if outcome.profiles_path is None:
+            continue
+        from .chute import read_result
+
+        path = target / Path(outcome.profiles_path).name
+        profiles = slim_profiles(Profiles.read(outcome.profiles_path))
+        result = read_result(Path(work_directory) / outcome.name / "result.h5")
+        profiles.provenance.update(stationarity(result))
+        profiles.write(path)
+        os.chmod(path, 0o644)
+        written.append(path)
+    return [dataclasses.replace(o, profiles_path=str(target / Path(o.profiles_path).name))
+            if o.profiles_path else o for o in outcomes]

@@ -1,0 +1,79 @@
+"""Snapshot and contact data handed from the DEM to coarse graining (docs/architecture.md)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Contacts", "Snapshot", "SnapshotAccumulator"]
+
+
+@dataclass(frozen=True)
+class Contacts:
+    """M contacts, each physical contact exactly once.
+
+    Attributes
+    ----------
+    i : (M,) int64
+        Flowing particle index.
+    j : (M,) int64
+        Partner: flowing-particle index, or base-particle index where ``is_base``.
+    is_base : (M,) bool
+        True for contacts with a fixed base particle.
+    force : (M, 3) float64
+        Force on i from j (f_ij), normal + tangential.
+    branch : (M, 3) float64
+        r_i − r_j (minimum image) for flow–flow; a_ik = r_i − c_ik for base contacts.
+    contact_point : (M, 3) float64
+        c_ij in the box frame (x, y may lie outside [0, l) by less than d).
+    """
+
+    i: np.ndarray
+    j: np.ndarray
+    is_base: np.ndarray
+    force: np.ndarray
+    branch: np.ndarray
+    contact_point: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.i.shape[0])
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """State of the flowing particles at one time (copies; safe to keep).
+
+    Attributes
+    ----------
+    time : float
+    positions : (N, 3) float64
+        x and y wrapped into [0, lx) × [0, ly).
+    velocities : (N, 3) float64
+    angular_velocities : (N, 3) float64
+    contacts : Contacts
+    box : (lx, ly)
+    mass : float
+    diameter : float
+    """
+
+    time: float
+    positions: np.ndarray
+    velocities: np.ndarray
+    angular_velocities: np.ndarray
+    contacts: Contacts
+    box: tuple[float, float]
+    mass: float = 1.0
+    diameter: float = 1.0
+
+
+@runtime_checkable
+class SnapshotAccumulator(Protocol):
+    """Consumer of snapshots (e.g. coarse graining); its state goes into checkpoints."""
+
+    def accumulate(self, snapshot: Snapshot) -> None: ...
+
+    def get_state(self) -> dict[str, np.ndarray]: ...
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None: ...

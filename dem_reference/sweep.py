@@ -1,0 +1,439 @@
+"""Sweeps of DEM chute runs over (θ, N), serial, on local cores, or on a Dask cluster.
+
+Every task is one :func:`~dem_reference.chute.run_chute` with a
+:class:`~dem_reference.coarse_graining.CoarseGraining` accumulator attached (widths 0.05 and
+1 by default, Δz = 0.05); a steady run writes its own profiles file
+``<directory>/<name>.h5`` atomically (``rheology.profiles`` schema, with the run's full
+provenance), and every run keeps its checkpoint in ``<directory>/<name>/`` so an interrupted
+sweep resumes where it stopped (finished runs are not recomputed).
+
+Executors (no home-made scheduler):
+
+- ``workers=1``: serial, in this process;
+- ``workers=k > 1``: :class:`concurrent.futures.ProcessPoolExecutor` with k processes;
+- ``scheduler="tcp://host:8786"`` (or a ``distributed.Client``): Dask distributed
+  (optional extra ``pip install .[cluster]``), ``client.map`` + ``client.gather``.
+
+Results do not depend on the executor: each task runs its engine and its coarse graining with
+a fixed number of numba threads (``threads_per_task``, default 1), the DEM is deterministic
+for a seed and a thread count, and tasks share nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+__all__ = [
+    "SweepTask",
+    "SweepOutcome",
+    "sweep_tasks",
+    "run_task",
+    "run_sweep",
+    "coarse_graining_range",
+    "bagnold_initial_configuration",
+    "add_sweep_arguments",
+    "handle_sweep_arguments",
+]
+
+#: Volume fraction used only to estimate the flow height for the coarse-graining grid.
+_HEIGHT_ESTIMATE_VOLUME_FRACTION = 0.5
+#: Space kept above the estimated surface for the dilute surface layer and the kernel (d).
+_GRID_HEADROOM = 6.0
+
+
+@dataclass(frozen=True)
+class SweepTask:
+    """One chute run of a sweep and where its files go.
+
+    Parameters
+    ----------
+    params : ChuteParams
+        The run (its ``n_threads`` is overridden by ``threads_per_task``).
+    name : str
+        File stem: profiles in ``directory/name.h5``, checkpoint in ``directory/name/``.
+    directory : str
+        Output directory of the sweep.
+    widths : tuple of float
+        Coarse-graining widths (paper: 0.05 and 1).
+    dz : float
+        Coarse-graining grid spacing (paper: 0.05).
+    threads_per_task : int
+        numba threads of the engine and of the coarse graining in this task, >= 1.
+    checkpoint_every : float or None
+        Simulated time between checkpoints.
+    progress : bool
+        tqdm bar of the run (off for parallel sweeps).
+    extra_provenance : dict
+        Added to the profiles file's root attributes.
+    bagnold_velocity_scale : float or None
+        If given, start from the seeded base and random insertion of ``params`` but with the
+        flowing particles moving at this fraction of the μ(I) Bagnold velocity of their
+        (compacted) height (:func:`bagnold_initial_configuration`), which shortens the
+        approach to steady state; None: at rest (the paper's start).
+    """
+
+    params: Any
+    name: str
+    directory: str
+    widths: tuple[float, ...] = (0.05, 1.0)
+    dz: float = 0.05
+    threads_per_task: int = 1
+    checkpoint_every: float | None = 50.0
+    progress: bool = False
+    extra_provenance: dict = field(default_factory=dict)
+    bagnold_velocity_scale: float | None = None
+
+    def __post_init__(self):
+        if not self.name or "/" in self.name:
+            raise ValueError(f"SweepTask: name must be non-empty without '/', got {self.name!r}")
+        if not (isinstance(self.threads_per_task, int) and self.threads_per_task >= 1):
+            raise ValueError(f"SweepTask: threads_per_task must be an integer >= 1, got "
+                             f"{self.threads_per_task!r}")
+
+    @property
+    def profiles_path(self) -> Path:
+        return Path(self.directory) / f"{self.name}.h5"
+
+    @property
+    def work_directory(self) -> Path:
+        return Path(self.directory) / self.name
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """What one task produced.
+
+    Attributes
+    ----------
+    name : str
+    theta_deg : float
+    n_flow : int
+    status : str
+        ``steady``, ``accelerating``, ``arrested`` or ``unsteady``.
+    message : str
+    profiles_path : str or None
+        The profiles file (steady runs only).
+    steady_time : float or None
+    n_snapshots : int
+    wall_time : float
+        Seconds of wall time of the DEM run (summed over resumed segments).
+    steps_per_second : float
+    """
+
+    name: str
+    theta_deg: float
+    n_flow: int
+    status: str
+    message: str
+    profiles_path: str | None
+    steady_time: float | None
+    n_snapshots: int
+    wall_time: float
+    steps_per_second: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def bagnold_initial_configuration(params, volume_fraction: float = 0.55, scale: float = 1.0):
+    """Seeded base and random insertion of ``params`` with a Bagnold velocity profile.
+
+    Positions are exactly those of :func:`~dem_reference.chute.make_initial_configuration`
+    (same seed). A particle inserted at height z (insertion layer [z0, z0 + H]) gets the
+    down-slope velocity u(ζ) of the paper's μ(I) rheology (Eq 41) at the height
+    ζ = (z − z0) h/H it will have once the loose insertion (ν = 0.3) has compacted to
+    ``volume_fraction``: u(ζ) = s (2/3) I √(ν g cos θ) (h^{3/2} − (h − ζ)^{3/2}), with h the
+    flow height at that volume fraction, I = I(tan θ) (zero below the arrest angle) and s =
+    ``scale``. Only the start differs; the steady state the detector accepts does not.
+
+    Returns
+    -------
+    InitialConfiguration
+    """
+    import numpy as np
+
+    from rheology import MuIRheology
+
+    from .chute import InitialConfiguration, make_initial_configuration
+
+    config = make_initial_configuration(params)
+    lx, ly = params.box
+    height = params.n_flow * math.pi / 6.0 / (volume_fraction * lx * ly)
+    z = config.flow_positions[:, 2]
+    z0, z1 = float(z.min()), float(z.max())
+    zeta = (z - z0) / max(z1 - z0, 1e-12) * height
+    mu = math.tan(params.theta)
+    model = MuIRheology()
+    inertial = 0.0 if mu >= model.friction_bounds[1] else float(model.inertial_number(mu))
+    velocity = np.zeros_like(config.flow_positions)
+    velocity[:, 0] = scale * (2.0 / 3.0) * inertial * math.sqrt(volume_fraction * math.cos(params.theta)) * (
+        height ** 1.5 - np.clip(height - zeta, 0.0, None) ** 1.5)
+    return InitialConfiguration(config.base_positions, config.flow_positions, velocity, None)
+
+
+def coarse_graining_range(params, dz: float = 0.05) -> tuple[float, float]:
+    """(z_min, z_max) of the coarse-graining grid of a run: from below the base surface
+    (z = 0; base centres lie in [−t, 0]) to well above the estimated flow surface."""
+    lx, ly = params.box
+    height = params.n_flow * (math.pi / 6.0) / (lx * ly * _HEIGHT_ESTIMATE_VOLUME_FRACTION)
+    z_min = -1.0
+    steps = math.ceil((height + _GRID_HEADROOM - z_min) / dz)
+    return z_min, z_min + steps * dz
+
+
+def _provenance(task: SweepTask, result) -> dict[str, Any]:
+    params = result.params
+    out = {
+        "theta_deg": float(params.theta_deg),
+        "n_flow": int(params.n_flow),
+        "seed": int(params.seed),
+        "box": [float(v) for v in params.box],
+        "status": result.status.value,
+        "status_message": result.message,
+        "steady_time": -1.0 if result.steady_time is None else float(result.steady_time),
+        "averaging_window_start": float(result.averaging_window[0]) if result.averaging_window else -1.0,
+        "averaging_window_end": float(result.averaging_window[1]) if result.averaging_window else -1.0,
+        "snapshot_interval_nominal": float(params.resolved_snapshot_interval),
+        "time_step": float(params.resolved_time_step),
+        "base_height": 0.0,
+        "chute_params": params.to_dict(),
+        "wall_time_s": float(result.wall_time),
+        "steps_per_second": float(result.steps_per_second),
+        "threads": int(task.threads_per_task),
+        "run_name": task.name,
+        "initial_state": ("random insertion at rest" if task.bagnold_velocity_scale is None
+                          else f"random insertion, {task.bagnold_velocity_scale:g} x mu(I) "
+                               "Bagnold velocity"),
+        "label": task.name,
+    }
+    out.update(task.extra_provenance)
+    return out
+
+
+def _outcome(task: SweepTask, result, path: str | None) -> SweepOutcome:
+    return SweepOutcome(task.name, float(result.params.theta_deg), int(result.params.n_flow),
+                        result.status.value, result.message, path, result.steady_time,
+                        int(result.n_snapshots), float(result.wall_time),
+                        float(result.steps_per_second))
+
+
+class _CheckpointedAccumulator:
+    """Wraps a CoarseGraining so that its state survives the chute's HDF5 checkpoints:
+    string entries (the configuration) are stored as uint8 bytes and decoded on restore."""
+
+    def __init__(self, accumulator):
+        self.accumulator = accumulator
+
+    def accumulate(self, snapshot) -> None:
+        self.accumulator.accumulate(snapshot)
+
+    def get_state(self) -> dict:
+        import numpy as np
+
+        state = {}
+        for key, value in self.accumulator.get_state().items():
+            array = np.asarray(value)
+            if array.dtype.kind == "U":
+                state["text:" + key] = np.frombuffer(str(array[()]).encode(), dtype=np.uint8).copy()
+            else:
+                state[key] = value
+        return state
+
+    def set_state(self, state) -> None:
+        import numpy as np
+
+        decoded = {}
+        for key, value in state.items():
+            if key.startswith("text:"):
+                decoded[key[5:]] = np.array(bytes(np.asarray(value, dtype=np.uint8)).decode())
+            else:
+                decoded[key] = value
+        self.accumulator.set_state(decoded)
+
+
+def run_task(task: SweepTask) -> SweepOutcome:
+    """Run one task (any process): DEM + coarse graining, then write the profiles file.
+
+    Resumes from ``task.work_directory/checkpoint.h5`` if present; a finished run is not
+    recomputed (its stored result and accumulator are reused). Top-level, so that process
+    pools and Dask can pickle it.
+    """
+    import numba
+
+    from .chute import run_chute
+    from .coarse_graining import CoarseGraining
+
+    previous = numba.get_num_threads()
+    numba.set_num_threads(task.threads_per_task)  # fixes the CG slot layout and the engine
+    try:
+        params = dataclasses.replace(task.params, n_threads=task.threads_per_task)
+        z_min, z_max = coarse_graining_range(params, task.dz)
+        cg = CoarseGraining(box=params.box, z_min=z_min, z_max=z_max, dz=task.dz,
+                            widths=tuple(task.widths), theta=params.theta)
+        os.makedirs(task.directory, exist_ok=True)
+        initial = (None if task.bagnold_velocity_scale is None else
+                   bagnold_initial_configuration(params, scale=task.bagnold_velocity_scale))
+        result = run_chute(params, [_CheckpointedAccumulator(cg)], output=task.work_directory,
+                           checkpoint_every=task.checkpoint_every, resume=True,
+                           progress=task.progress, initial=initial)
+    finally:
+        numba.set_num_threads(previous)
+    path = None
+    if result.is_steady and cg.n_snapshots > 0:
+        cg.profiles(provenance=_provenance(task, result)).write(task.profiles_path)
+        path = str(task.profiles_path)
+    summary = task.work_directory / "outcome.json"
+    outcome = _outcome(task, result, path)
+    tmp = summary.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(outcome.to_dict(), indent=2))
+    os.replace(tmp, summary)
+    return outcome
+
+
+def sweep_tasks(thetas_deg: Iterable[float], n_flows: Iterable[int], base_params,
+                directory: str | os.PathLike, **task_options) -> list[SweepTask]:
+    """The tasks of a sweep over the product θ × N (other parameters from ``base_params``).
+
+    Names are ``theta<θ>_n<N>_seed<seed>``.
+    """
+    tasks = []
+    for theta in thetas_deg:
+        for n_flow in n_flows:
+            params = dataclasses.replace(base_params, theta_deg=float(theta), n_flow=int(n_flow))
+            name = f"theta{float(theta):g}_n{int(n_flow)}_seed{params.seed}"
+            tasks.append(SweepTask(params, name, os.fspath(directory), **task_options))
+    if not tasks:
+        raise ValueError("sweep_tasks: empty sweep (no inclinations or no particle numbers)")
+    return tasks
+
+
+def run_sweep(tasks: Sequence[SweepTask], workers: int = 1, scheduler=None,
+              progress: bool = True) -> list[SweepOutcome]:
+    """Run ``tasks`` and return their outcomes in task order.
+
+    Parameters
+    ----------
+    tasks : sequence of SweepTask
+    workers : int
+        Local processes (1: serial in this process). Ignored with ``scheduler``.
+    scheduler : str or distributed.Client, optional
+        Address of a Dask scheduler (``tcp://host:8786``) or a connected client.
+    progress : bool
+        tqdm bar over finished tasks.
+    """
+    tasks = list(tasks)
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    names = [t.name for t in tasks]
+    if len(set(names)) != len(names):
+        raise ValueError(f"task names must be unique, got {names}")
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(tasks), unit="run", desc="sweep", disable=not progress)
+    outcomes: dict[str, SweepOutcome] = {}
+    try:
+        if scheduler is not None:
+            try:
+                from distributed import Client, as_completed
+            except ImportError:  # pragma: no cover - optional extra
+                raise ValueError("--scheduler needs Dask distributed: pip install .[cluster]") from None
+            client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+            try:
+                futures = client.map(run_task, tasks, pure=False, key=[f"chute-{n}" for n in names])
+                for future in as_completed(futures):
+                    outcome = future.result()
+                    outcomes[outcome.name] = outcome
+                    bar.update()
+            finally:
+                if client is not scheduler:
+                    client.close()
+        elif workers == 1:
+            for task in tasks:
+                outcomes[task.name] = run_task(task)
+                bar.update()
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed as done
+
+            # spawn, not fork: numba's OpenMP threading layer must not be forked
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                futures = [pool.submit(run_task, task) for task in tasks]
+                for future in done(futures):
+                    outcome = future.result()
+                    outcomes[outcome.name] = outcome
+                    bar.update()
+    finally:
+        bar.close()
+    return [outcomes[name] for name in names]
+
+
+# ---------------------------------------------------------------------------------------
+# ``chute dem`` options (called from dem_reference/cli.py)
+# ---------------------------------------------------------------------------------------
+
+
+def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--reference`` and the sweep options to the ``chute dem`` parser."""
+    group = parser.add_argument_group(
+        "reference dataset and sweeps (issue 6)",
+        "--sweep-theta-deg/--sweep-n-flow run the product θ × N\n(other options as above) on "
+        "--workers local processes\nor a Dask cluster (--scheduler); profiles in --output.")
+    group.add_argument("--reference", action="store_true",
+                       help="regenerate the shipped reference dataset (dem_reference.reference); "
+                            "checkpoints go to --output (default ./chute-reference-work), "
+                            "rerun the same command to resume")
+    group.add_argument("--reference-dir", type=Path, default=None,
+                       help="write the reference profiles here instead of the package data directory")
+    group.add_argument("--sweep-theta-deg", type=float, nargs="+", default=None, metavar="THETA",
+                       help="inclinations of a sweep (degrees)")
+    group.add_argument("--sweep-n-flow", type=int, nargs="+", default=None, metavar="N",
+                       help="particle numbers of a sweep (default: --n-flow)")
+    group.add_argument("--workers", type=int, default=None,
+                       help="local worker processes of a sweep (default: number of cores)")
+    group.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run the sweep on a Dask distributed scheduler (tcp://host:8786)")
+
+
+def handle_sweep_arguments(args: argparse.Namespace) -> int | None:
+    """Run ``--reference`` or a sweep if requested; None if neither (a single run follows)."""
+    if getattr(args, "reference", False):
+        from .reference import run_reference
+
+        work = args.output if args.output is not None else Path("chute-reference-work")
+        outcomes = run_reference(directory=args.reference_dir, work_directory=work,
+                                 workers=args.workers or os.cpu_count() or 1,
+                                 scheduler=args.scheduler, progress=not args.no_progress)
+        return _report(outcomes)
+    if getattr(args, "sweep_theta_deg", None) is None:
+        if getattr(args, "sweep_n_flow", None) is not None:
+            raise ValueError("--sweep-n-flow needs --sweep-theta-deg")
+        return None
+    from .chute import ChuteParams
+    from .cli import params_from_args
+
+    base = params_from_args(args)
+    n_flows = args.sweep_n_flow or [base.n_flow]
+    directory = args.output if args.output is not None else Path("chute-sweep")
+    workers = args.workers or os.cpu_count() or 1
+    tasks = sweep_tasks(args.sweep_theta_deg, n_flows, base, directory,
+                        checkpoint_every=args.checkpoint_every,
+                        threads_per_task=args.threads or 1)
+    outcomes = run_sweep(tasks, workers=workers, scheduler=args.scheduler,
+                         progress=not args.no_progress)
+    return _report(outcomes)
+
+
+def _report(outcomes: Sequence[SweepOutcome]) -> int:
+    for o in outcomes:
+        where = o.profiles_path or "(no profiles: not steady)"
+        print(f"{o.name}: {o.status} ({o.message}); wall {o.wall_time:.0f} s; {where}")
+    return 0 if all(o.status == "steady" for o in outcomes) else 1

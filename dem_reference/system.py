@@ -1,0 +1,779 @@
+"""`DEMSystem`: flowing spheres on fixed base particles, periodic in x, y, open in z.
+
+The whole step loop (integration, neighbour-list rebuilds, forces, blow-up guard) runs
+inside one numba function per :meth:`DEMSystem.run` call. Forces are computed from two
+half neighbour lists (flow–flow, flow–base; see :mod:`dem_reference.partition`) in two
+passes per thread: a branch-free pass that selects the touching pairs of the thread's rows,
+then a pass over those contacts only (:func:`dem_reference.contact.contact_force`). Each
+thread owns a fixed range of rows (balanced by pair count at every rebuild) and its own
+force/torque buffer; the buffers are summed in thread order afterwards, so results are
+bit-for-bit deterministic for a given thread count (they differ in the last bits between
+thread counts). With one thread a non-parallel build of the same driver is used.
+"""
+
+from __future__ import annotations
+
+import math
+import types
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from .contact import (
+    DX, DY, DZ, FX, FY, FZ, HX, HY, HZ, N_SCRATCH_ROWS, TX, TY, TZ, VX, VY, VZ, WX, WY, WZ, contact_block,
+    contact_energy, contact_force,
+)
+from .integrate import VELOCITY_LIMIT, half_kick_and_drift
+from .params import ContactParams
+from .partition import build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace
+from .snapshot import Contacts, Snapshot
+from .space import validate_box, wrap
+
+__all__ = ["DEMSystem", "SimulationBlowUpError"]
+
+# Overlap (in diameters) above which a run is stopped as blown up.
+DEFAULT_OVERLAP_LIMIT = 0.1
+
+
+class SimulationBlowUpError(RuntimeError):
+    """The simulation became unphysical (huge overlap or non-finite velocity)."""
+
+
+# --------------------------------------------------------------------------- kernels
+#
+# Lists (see partition.py), per kind "ff" (flow-flow) and "fb" (flow-base):
+#   off (N+1,) CSR row offsets, i (M,) row of each entry, j (M,) partner, shift (M, 2),
+#   hist (M, 3) tangential spring ξ, last (M,) step of the last force evaluation in which
+#   the pair touched. The history of an entry is alive only if last == previous step: a
+#   contact that opened is thereby dropped without touching non-touching pairs each step.
+
+# Contacts processed per block (scratch of 18 x BLOCK doubles per thread: fits in L1).
+BLOCK = 128
+
+
+@njit(cache=True)
+def _select(p_lo, p_hi, x, partner, ii, jj, shift, sel, d2):
+    """Branch-free selection of the touching entries p in [p_lo, p_hi) into sel[p_lo:]; returns count."""
+    nc = 0
+    for p in range(p_lo, p_hi):
+        i = ii[p]
+        j = jj[p]
+        dx = x[i, 0] - partner[j, 0] + shift[p, 0]
+        dy = x[i, 1] - partner[j, 1] + shift[p, 1]
+        dz = x[i, 2] - partner[j, 2]
+        sel[p_lo + nc] = p
+        nc += dx * dx + dy * dy + dz * dz < d2
+    return nc
+
+
+@njit(cache=True)
+def _contacts_pass(s0, nc, x, v, w, partner, ii, jj, shift, hist, last, sel, scratch, fbuf, tbuf, is_base, stamp,
+                   kn, kt, inv_kt, damp_n, damp_t, mu, diameter, dt):
+    """Forces of the selected contacts sel[s0:s0+nc] in blocks (gather, law, scatter); returns min r²."""
+    min_rsq = np.inf
+    for b0 in range(s0, s0 + nc, BLOCK):
+        m = min(BLOCK, s0 + nc - b0)
+        for c in range(m):  # gather
+            p = sel[b0 + c]
+            i = ii[p]
+            j = jj[p]
+            dx = x[i, 0] - partner[j, 0] + shift[p, 0]
+            dy = x[i, 1] - partner[j, 1] + shift[p, 1]
+            dz = x[i, 2] - partner[j, 2]
+            scratch[DX, c] = dx
+            scratch[DY, c] = dy
+            scratch[DZ, c] = dz
+            min_rsq = min(min_rsq, dx * dx + dy * dy + dz * dz)
+            if is_base:
+                scratch[VX, c] = v[i, 0]
+                scratch[VY, c] = v[i, 1]
+                scratch[VZ, c] = v[i, 2]
+                scratch[WX, c] = 0.5 * w[i, 0]
+                scratch[WY, c] = 0.5 * w[i, 1]
+                scratch[WZ, c] = 0.5 * w[i, 2]
+            else:
+                scratch[VX, c] = v[i, 0] - v[j, 0]
+                scratch[VY, c] = v[i, 1] - v[j, 1]
+                scratch[VZ, c] = v[i, 2] - v[j, 2]
+                scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
+                scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
+                scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
+            alive = last[p] == stamp - 1  # else: a new contact, its history starts at zero
+            scratch[HX, c] = hist[p, 0] if alive else 0.0
+            scratch[HY, c] = hist[p, 1] if alive else 0.0
+            scratch[HZ, c] = hist[p, 2] if alive else 0.0
+            last[p] = stamp
+        contact_block(scratch, m, kn, kt, inv_kt, damp_n, damp_t, mu, diameter, dt)
+        for c in range(m):  # scatter
+            p = sel[b0 + c]
+            i = ii[p]
+            hist[p, 0] = scratch[HX, c]
+            hist[p, 1] = scratch[HY, c]
+            hist[p, 2] = scratch[HZ, c]
+            fbuf[i, 0] += scratch[FX, c]
+            fbuf[i, 1] += scratch[FY, c]
+            fbuf[i, 2] += scratch[FZ, c]
+            tbuf[i, 0] += scratch[TX, c]
+            tbuf[i, 1] += scratch[TY, c]
+            tbuf[i, 2] += scratch[TZ, c]
+            if not is_base:
+                j = jj[p]
+                fbuf[j, 0] -= scratch[FX, c]
+                fbuf[j, 1] -= scratch[FY, c]
+                fbuf[j, 2] -= scratch[FZ, c]
+                tbuf[j, 0] += scratch[TX, c]
+                tbuf[j, 1] += scratch[TY, c]
+                tbuf[j, 2] += scratch[TZ, c]
+    return min_rsq
+
+
+@njit(cache=True)
+def _chunk_forces(c, n_chunks, x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift,
+                  fb_hist, fb_last, sel, selb, scratch, fbuf, tbuf, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
+                  diameter, dt):
+    """Contact forces of chunk c (a fixed 1/n_chunks of each list) into its buffers; returns min r²."""
+    d2 = diameter * diameter
+    inv_kt = 1.0 / kt if kt > 0.0 else 0.0
+    m = ff_j.shape[0]
+    lo = (m * c) // n_chunks
+    hi = (m * (c + 1)) // n_chunks
+    nc = _select(lo, hi, x, x, ff_i, ff_j, ff_shift, sel, d2)
+    r1 = _contacts_pass(lo, nc, x, v, w, x, ff_i, ff_j, ff_shift, ff_hist, ff_last, sel, scratch, fbuf, tbuf, False,
+                        stamp, kn, kt, inv_kt, dn_ff, dt_ff, mu, diameter, dt)
+    m = fb_j.shape[0]
+    lo = (m * c) // n_chunks
+    hi = (m * (c + 1)) // n_chunks
+    nc = _select(lo, hi, x, base, fb_i, fb_j, fb_shift, selb, d2)
+    r2 = _contacts_pass(lo, nc, x, v, w, base, fb_i, fb_j, fb_shift, fb_hist, fb_last, selb, scratch, fbuf, tbuf,
+                        True, stamp, kn, kt, inv_kt, dn_fb, dt_fb, mu, diameter, dt)
+    return min(r1, r2)
+
+
+@njit(cache=True)
+def _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more):
+    """Per particle in [lo, hi): F = m g + Σ_t buffer_t (buffers zeroed), T likewise; second half kick;
+    if ``more``, the first half kick and the drift of the next step.
+
+    Returns (max squared displacement since the list build, all velocities finite). The
+    arithmetic per particle is exactly that of half_kick + half_kick_and_drift, so a run
+    split into two calls is bit-identical to one call.
+    """
+    n_chunks = fbuf.shape[0]
+    ok = True
+    dmax = 0.0
+    for i in range(lo, hi):
+        fx = mass * gx
+        fy = mass * gy
+        fz = mass * gz
+        tx = 0.0
+        ty = 0.0
+        tz = 0.0
+        for t in range(n_chunks):
+            fx += fbuf[t, i, 0]
+            fy += fbuf[t, i, 1]
+            fz += fbuf[t, i, 2]
+            tx += tbuf[t, i, 0]
+            ty += tbuf[t, i, 1]
+            tz += tbuf[t, i, 2]
+            fbuf[t, i, 0] = 0.0
+            fbuf[t, i, 1] = 0.0
+            fbuf[t, i, 2] = 0.0
+            tbuf[t, i, 0] = 0.0
+            tbuf[t, i, 1] = 0.0
+            tbuf[t, i, 2] = 0.0
+        vx = v[i, 0] + hm * fx
+        vy = v[i, 1] + hm * fy
+        vz = v[i, 2] + hm * fz
+        wx = w[i, 0] + hi_ * tx
+        wy = w[i, 1] + hi_ * ty
+        wz = w[i, 2] + hi_ * tz
+        if more:
+            vx += hm * fx
+            vy += hm * fy
+            vz += hm * fz
+            wx += hi_ * tx
+            wy += hi_ * ty
+            wz += hi_ * tz
+            px = x[i, 0] + dt * vx
+            py = x[i, 1] + dt * vy
+            pz = x[i, 2] + dt * vz
+            x[i, 0] = px
+            x[i, 1] = py
+            x[i, 2] = pz
+            ex = px - ref[i, 0]
+            ey = py - ref[i, 1]
+            ez = pz - ref[i, 2]
+            dmax = max(dmax, ex * ex + ey * ey + ez * ez)
+        else:  # F and T are only read by the first half kick of a later run()
+            f[i, 0] = fx
+            f[i, 1] = fy
+            f[i, 2] = fz
+            tq[i, 0] = tx
+            tq[i, 1] = ty
+            tq[i, 2] = tz
+        v[i, 0] = vx
+        v[i, 1] = vy
+        v[i, 2] = vz
+        w[i, 0] = wx
+        w[i, 1] = wy
+        w[i, 2] = wz
+        ok = ok and (abs(vx) + abs(vy) + abs(vz) + abs(wx) + abs(wy) + abs(wz) < VELOCITY_LIMIT)
+    return dmax, ok
+
+
+@njit(cache=True)
+def _rebuild(x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
+             lx, ly, cutoff, valid_stamp):
+    """Wrap positions, rebuild both lists, carry the live histories over; returns the new arrays."""
+    x_old = x.copy()
+    wrap_positions_inplace(x, lx, ly)
+    n_off, n_j, n_shift, nb_off, nb_j, nb_shift = build_neighbour_list(x, base, lx, ly, cutoff)
+    n_hist = np.empty((n_j.shape[0], 3), dtype=np.float64)
+    n_last = np.empty(n_j.shape[0], dtype=np.int64)
+    transfer_history(ff_off, ff_j, ff_shift, ff_hist, ff_last, x_old, n_off, n_j, n_shift, n_hist, n_last,
+                     x, x_old, x, lx, ly, valid_stamp)
+    nb_hist = np.empty((nb_j.shape[0], 3), dtype=np.float64)
+    nb_last = np.empty(nb_j.shape[0], dtype=np.int64)
+    transfer_history(fb_off, fb_j, fb_shift, fb_hist, fb_last, x_old, nb_off, nb_j, nb_shift, nb_hist, nb_last,
+                     x, base, base, lx, ly, valid_stamp)
+    ref[:, :] = x
+    return (n_off, row_index(n_off), n_j, n_shift, n_hist, n_last,
+            nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
+
+
+def _driver(
+    n_steps, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
+    fb_shift, fb_hist, fb_last, fbuf, tbuf, gx, gy, gz, mass, inertia, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
+    diameter, dt, lx, ly, cutoff, half_skin_sq, min_rsq_allowed,
+):
+    """Advance ``n_steps`` steps from step ``step0``. Compiled twice: serial and ``parallel=True``."""
+    n_chunks = fbuf.shape[0]
+    n = x.shape[0]
+    hm = 0.5 * dt / mass
+    hi_ = 0.5 * dt / inertia
+    pb = np.empty(n_chunks + 1, dtype=np.int64)
+    for c in range(n_chunks + 1):
+        pb[c] = (c * n) // n_chunks
+    sel = np.empty(ff_j.shape[0], dtype=np.int64)
+    selb = np.empty(fb_j.shape[0], dtype=np.int64)
+    scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
+    status = 0
+    steps_done = 0
+    n_rebuilds = 0
+    worst = 0.0
+    dmax = np.zeros(n_chunks)
+    ok = np.ones(n_chunks, dtype=np.bool_)
+    min_rsq = np.full(n_chunks, np.inf)
+    if n_steps > 0:
+        for c in prange(n_chunks):
+            dmax[c], ok[c] = half_kick_and_drift(pb[c], pb[c + 1], x, v, w, f, tq, ref, hm, hi_, dt)
+    for step in range(n_steps):
+        stamp = step0 + step + 1
+        if not ok.all():
+            status = 2
+            break
+        if dmax.max() > half_skin_sq:
+            (ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
+             fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last) = _rebuild(
+                x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
+                lx, ly, cutoff, stamp - 1,
+            )
+            sel = np.empty(ff_j.shape[0], dtype=np.int64)
+            selb = np.empty(fb_j.shape[0], dtype=np.int64)
+            n_rebuilds += 1
+        for c in prange(n_chunks):
+            min_rsq[c] = _chunk_forces(
+                c, n_chunks, x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
+                fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
+                diameter, dt,
+            )
+        # Stop after this step if an overlap is too large (the forces are then stored).
+        more = step + 1 < n_steps and min_rsq.min() >= min_rsq_allowed
+        for c in prange(n_chunks):
+            dmax[c], ok[c] = _finish(
+                pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+            )
+        steps_done = step + 1
+        if min_rsq.min() < min_rsq_allowed:
+            status = 1
+            worst = diameter - math.sqrt(min_rsq.min())
+            break
+    if status == 0 and not ok.all():
+        status = 2
+    return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
+            fb_j, fb_shift, fb_hist, fb_last)
+
+
+def _compile_driver(name: str, parallel: bool):
+    # Separate function objects (own __qualname__) so the two builds get separate cache files.
+    fn = types.FunctionType(_driver.__code__, _driver.__globals__, name, _driver.__defaults__, _driver.__closure__)
+    fn.__qualname__ = name
+    fn.__doc__ = _driver.__doc__
+    return njit(cache=True, parallel=parallel)(fn)
+
+
+_run_serial = _compile_driver("_run_serial", False)
+_run_parallel = _compile_driver("_run_parallel", True)
+
+
+@njit(cache=True)
+def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist, fb_last,
+                   stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt):
+    """All touching pairs of the current state, forces evaluated at this state without
+    advancing the history: (i, j, is_base, force, branch, point, energy, torque).
+    Histories are those of the last force evaluation (``last == stamp``), else zero."""
+    d2 = diameter * diameter
+    zero = np.zeros((1, 3))
+    m = 0
+    for p in range(ff_j.shape[0]):
+        i = ff_i[p]
+        j = ff_j[p]
+        dx = x[i, 0] - x[j, 0] + ff_shift[p, 0]
+        dy = x[i, 1] - x[j, 1] + ff_shift[p, 1]
+        dz = x[i, 2] - x[j, 2]
+        m += dx * dx + dy * dy + dz * dz < d2
+    for p in range(fb_j.shape[0]):
+        i = fb_i[p]
+        b = fb_j[p]
+        dx = x[i, 0] - base[b, 0] + fb_shift[p, 0]
+        dy = x[i, 1] - base[b, 1] + fb_shift[p, 1]
+        dz = x[i, 2] - base[b, 2]
+        m += dx * dx + dy * dy + dz * dz < d2
+    ci = np.empty(m, dtype=np.int64)
+    cj = np.empty(m, dtype=np.int64)
+    cb = np.empty(m, dtype=np.bool_)
+    force = np.empty((m, 3))
+    torque = np.empty((m, 3))
+    branch = np.empty((m, 3))
+    point = np.empty((m, 3))
+    energy = np.empty(m)
+    k = 0
+    for kind in range(2):
+        is_base = kind == 1
+        ii = fb_i if is_base else ff_i
+        jj = fb_j if is_base else ff_j
+        shift = fb_shift if is_base else ff_shift
+        hist = fb_hist if is_base else ff_hist
+        last = fb_last if is_base else ff_last
+        partner = base if is_base else x
+        dn = dn_fb if is_base else dn_ff
+        dtg = dt_fb if is_base else dt_ff
+        for p in range(jj.shape[0]):
+            i = ii[p]
+            j = jj[p]
+            dx = x[i, 0] - partner[j, 0] + shift[p, 0]
+            dy = x[i, 1] - partner[j, 1] + shift[p, 1]
+            dz = x[i, 2] - partner[j, 2]
+            if dx * dx + dy * dy + dz * dz >= d2:
+                continue
+            if is_base:
+                vrx, vry, vrz = v[i, 0], v[i, 1], v[i, 2]
+                wx, wy, wz = 0.5 * w[i, 0], 0.5 * w[i, 1], 0.5 * w[i, 2]
+            else:
+                vrx, vry, vrz = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
+                wx, wy, wz = 0.5 * (w[i, 0] + w[j, 0]), 0.5 * (w[i, 1] + w[j, 1]), 0.5 * (w[i, 2] + w[j, 2])
+            alive = last[p] == stamp
+            h = hist if alive else zero
+            q = p if alive else 0
+            fx, fy, fz, tx, ty, tz = contact_force(dx, dy, dz, vrx, vry, vrz, wx, wy, wz, h, q, kn, kt, dn, dtg, mu,
+                                                   diameter, dt, False)
+            ci[k] = i
+            cj[k] = j
+            cb[k] = is_base
+            force[k, 0] = fx
+            force[k, 1] = fy
+            force[k, 2] = fz
+            torque[k, 0] = tx
+            torque[k, 1] = ty
+            torque[k, 2] = tz
+            # flow-flow: r_i - r_j; base: a_ik = r_i - c_ik with c the middle of the overlap
+            scale = 0.5 if is_base else 1.0
+            branch[k, 0] = scale * dx
+            branch[k, 1] = scale * dy
+            branch[k, 2] = scale * dz
+            point[k, 0] = x[i, 0] - 0.5 * dx
+            point[k, 1] = x[i, 1] - 0.5 * dy
+            point[k, 2] = x[i, 2] - 0.5 * dz
+            energy[k] = contact_energy(dx, dy, dz, h, q, kn, kt, diameter)
+            k += 1
+    return ci, cj, cb, force, branch, point, energy, torque
+
+
+@njit(cache=True)
+def _static_forces(x, v, w, f, tq, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
+                   fb_last, stamp, gx, gy, gz, mass, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt):
+    """Forces and torques of the current state without advancing the history (set-up)."""
+    ci, cj, cb, force, branch, point, energy, torque = _contact_table(
+        x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist, fb_last, stamp, kn, kt,
+        dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt)
+    n = x.shape[0]
+    for i in range(n):
+        f[i, 0] = mass * gx
+        f[i, 1] = mass * gy
+        f[i, 2] = mass * gz
+        tq[i, 0] = 0.0
+        tq[i, 1] = 0.0
+        tq[i, 2] = 0.0
+    for k in range(ci.shape[0]):
+        i = ci[k]
+        for a in range(3):
+            f[i, a] += force[k, a]
+            tq[i, a] += torque[k, a]
+            if not cb[k]:
+                f[cj[k], a] -= force[k, a]
+                tq[cj[k], a] += torque[k, a]
+
+
+@njit(cache=True)
+def _max_overlap(x, base, ff_i, ff_j, ff_shift, fb_i, fb_j, fb_shift, diameter):
+    d2 = diameter * diameter
+    min_rsq = d2
+    for p in range(ff_j.shape[0]):
+        i = ff_i[p]
+        j = ff_j[p]
+        dx = x[i, 0] - x[j, 0] + ff_shift[p, 0]
+        dy = x[i, 1] - x[j, 1] + ff_shift[p, 1]
+        dz = x[i, 2] - x[j, 2]
+        min_rsq = min(min_rsq, dx * dx + dy * dy + dz * dz)
+    for p in range(fb_j.shape[0]):
+        i = fb_i[p]
+        b = fb_j[p]
+        dx = x[i, 0] - base[b, 0] + fb_shift[p, 0]
+        dy = x[i, 1] - base[b, 1] + fb_shift[p, 1]
+        dz = x[i, 2] - base[b, 2]
+        min_rsq = min(min_rsq, dx * dx + dy * dy + dz * dz)
+    return diameter - math.sqrt(min_rsq)
+
+
+# --------------------------------------------------------------------------- public class
+
+_LIST_KEYS = ("ff_off", "ff_i", "ff_j", "ff_shift", "ff_hist", "ff_last",
+              "fb_off", "fb_i", "fb_j", "fb_shift", "fb_hist", "fb_last")
+_LIST_DTYPES = {"off": np.int64, "i": np.int64, "j": np.int64, "shift": np.float64, "hist": np.float64,
+                "last": np.int64}
+
+
+def _as_particle_array(name: str, value, n: int | None = None) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64, copy=True)
+    if arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, 3)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise ValueError(f"{name} must have shape ({n}, 3) like positions, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains non-finite values")
+    return np.ascontiguousarray(arr)
+
+
+class DEMSystem:
+    """Flowing spheres over a rough base of fixed spheres (paper Sec. II).
+
+    Periodic in x and y with lengths ``box``, open in z. Contact law:
+    :mod:`dem_reference.contact`; time integration: :mod:`dem_reference.integrate`.
+
+    Parameters
+    ----------
+    positions : (N, 3) array
+        Flowing-particle centres.
+    base_positions : (Nb, 3) array
+        Fixed base-particle centres (same diameter); may be empty, shape (0, 3).
+    box : (lx, ly)
+        Periodic lengths; each must exceed d + skin.
+    gravity : (3,) array
+        Acceleration, e.g. (sin θ, 0, −cos θ).
+    params : ContactParams
+        Contact law, particle mass and diameter.
+    time_step : float, optional
+        Δt; default ``params.default_time_step()`` = t_c/50.
+    velocities, angular_velocities : (N, 3) array, optional
+        Initial values (default zero).
+    skin : float
+        Verlet skin; the list is rebuilt when a particle has moved more than skin/2.
+    n_threads : int, optional
+        Threads (and fixed work chunks); default ``numba.get_num_threads()``. Results are
+        deterministic for a given value.
+    overlap_limit : float
+        Stop with :class:`SimulationBlowUpError` when an overlap exceeds this many diameters.
+
+    Notes
+    -----
+    ``positions`` may lie outside the box by up to skin/2 between list rebuilds (they are
+    wrapped at each rebuild); :meth:`snapshot` always returns wrapped positions.
+    """
+
+    def __init__(self, positions, base_positions, box, gravity, params: ContactParams | None = None,
+                 time_step: float | None = None, velocities=None, angular_velocities=None, skin: float = 0.2,
+                 n_threads: int | None = None, overlap_limit: float = DEFAULT_OVERLAP_LIMIT):
+        params = ContactParams() if params is None else params
+        if not isinstance(params, ContactParams):
+            raise ValueError(f"params must be a ContactParams, got {type(params).__name__}")
+        self.params = params
+        self.box = validate_box(box)
+        x = _as_particle_array("positions", positions)
+        n = x.shape[0]
+        if n == 0:
+            raise ValueError("positions must contain at least one flowing particle")
+        base = _as_particle_array("base_positions", base_positions)
+        g = np.array(gravity, dtype=np.float64).reshape(-1)
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise ValueError(f"gravity must be a finite vector of shape (3,), got {gravity!r}")
+        self.gravity = g
+        dt = params.default_time_step() if time_step is None else time_step
+        if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"time_step must be a finite number > 0, got {time_step!r}")
+        self.time_step = float(dt)
+        if not (isinstance(skin, (int, float, np.floating)) and math.isfinite(skin) and skin > 0):
+            raise ValueError(f"skin must be a finite length > 0, got {skin!r}")
+        self.skin = float(skin)
+        if not (isinstance(overlap_limit, (int, float)) and 0 < overlap_limit < 1):
+            raise ValueError(f"overlap_limit must be in (0, 1) diameters, got {overlap_limit!r}")
+        self.overlap_limit = float(overlap_limit)
+        if n_threads is None:
+            n_threads = numba.get_num_threads()
+        if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or not (
+            1 <= n_threads <= numba.config.NUMBA_NUM_THREADS
+        ):
+            raise ValueError(
+                f"n_threads must be an integer in [1, {numba.config.NUMBA_NUM_THREADS}] "
+                f"(NUMBA_NUM_THREADS), got {n_threads!r}"
+            )
+        self.n_threads = int(n_threads)
+        self.cutoff = params.diameter + self.skin
+        check_box_for_cutoff(self.box, self.cutoff)
+
+        self._x = wrap(x, self.box)
+        self._base = wrap(base, self.box)
+        self._v = _as_particle_array("velocities", np.zeros((n, 3)) if velocities is None else velocities, n)
+        self._w = _as_particle_array(
+            "angular_velocities", np.zeros((n, 3)) if angular_velocities is None else angular_velocities, n
+        )
+        self._f = np.zeros((n, 3))
+        self._tq = np.zeros((n, 3))
+        self._fbuf = np.zeros((self.n_threads, n, 3))
+        self._tbuf = np.zeros((self.n_threads, n, 3))
+        self.step_count = 0
+        self.n_rebuilds = 0
+        lx, ly = self.box
+        ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift = build_neighbour_list(self._x, self._base, lx, ly, self.cutoff)
+        self._lists = {
+            "ff_off": ff_off, "ff_i": row_index(ff_off), "ff_j": ff_j, "ff_shift": ff_shift,
+            "ff_hist": np.zeros((ff_j.shape[0], 3)), "ff_last": np.full(ff_j.shape[0], -1, dtype=np.int64),
+            "fb_off": fb_off, "fb_i": row_index(fb_off), "fb_j": fb_j, "fb_shift": fb_shift,
+            "fb_hist": np.zeros((fb_j.shape[0], 3)), "fb_last": np.full(fb_j.shape[0], -1, dtype=np.int64),
+        }
+        self._ref = self._x.copy()
+        worst = self.max_overlap()
+        if worst > self.overlap_limit * params.diameter:
+            raise ValueError(
+                f"initial configuration has an overlap of {worst:.3g} d, above overlap_limit="
+                f"{self.overlap_limit} d: particles must start (nearly) non-overlapping"
+            )
+        self._static_forces()
+
+    # ------------------------------------------------------------------ internals
+    def _law(self):
+        p = self.params
+        return (
+            p.normal_stiffness, p.tangential_stiffness,
+            p.reduced_mass(False) * p.normal_damping, p.reduced_mass(False) * p.tangential_damping,
+            p.reduced_mass(True) * p.normal_damping, p.reduced_mass(True) * p.tangential_damping,
+            p.friction_coefficient, p.diameter, self.time_step,
+        )
+
+    def _pair_arrays(self):
+        L = self._lists
+        return (L["ff_i"], L["ff_j"], L["ff_shift"], L["ff_hist"], L["ff_last"],
+                L["fb_i"], L["fb_j"], L["fb_shift"], L["fb_hist"], L["fb_last"])
+
+    def _static_forces(self) -> None:
+        gx, gy, gz = self.gravity
+        _static_forces(self._x, self._v, self._w, self._f, self._tq, self._base, *self._pair_arrays(),
+                       self.step_count, gx, gy, gz, self.params.mass, *self._law())
+
+    def _contact_table(self):
+        return _contact_table(self._x, self._v, self._w, self._base, *self._pair_arrays(), self.step_count,
+                              *self._law())
+
+    @staticmethod
+    def _readonly(a: np.ndarray) -> np.ndarray:
+        view = a.view()
+        view.flags.writeable = False
+        return view
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def n_particles(self) -> int:
+        return self._x.shape[0]
+
+    @property
+    def time(self) -> float:
+        """Simulated time, step_count · Δt."""
+        return self.step_count * self.time_step
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N, 3) read-only view of the flowing-particle positions (see class notes on wrapping)."""
+        return self._readonly(self._x)
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self._readonly(self._v)
+
+    @property
+    def angular_velocities(self) -> np.ndarray:
+        return self._readonly(self._w)
+
+    @property
+    def forces(self) -> np.ndarray:
+        """(N, 3) read-only view: total force (contacts + m g) of the last evaluation."""
+        return self._readonly(self._f)
+
+    @property
+    def torques(self) -> np.ndarray:
+        return self._readonly(self._tq)
+
+    @property
+    def base_positions(self) -> np.ndarray:
+        return self._readonly(self._base)
+
+    def run(self, n_steps: int) -> None:
+        """Advance ``n_steps`` time steps (the whole loop runs in numba).
+
+        Raises
+        ------
+        SimulationBlowUpError
+            If an overlap exceeds ``overlap_limit`` d or a velocity becomes non-finite; the
+            system is left at the step where this was detected.
+        """
+        if not isinstance(n_steps, (int, np.integer)) or isinstance(n_steps, bool) or n_steps < 0:
+            raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+        if n_steps == 0:
+            return
+        L = self._lists
+        gx, gy, gz = self.gravity
+        lx, ly = self.box
+        p = self.params
+        min_rsq_allowed = (p.diameter * (1.0 - self.overlap_limit)) ** 2
+        args = (int(n_steps), int(self.step_count), self._x, self._v, self._w, self._f, self._tq, self._base, self._ref,
+                *(L[k] for k in _LIST_KEYS), self._fbuf, self._tbuf, gx, gy, gz, p.mass, p.moment_of_inertia,
+                *self._law(), lx, ly, self.cutoff, (0.5 * self.skin) ** 2, min_rsq_allowed)
+        if self.n_threads == 1:
+            out = _run_serial(*args)
+        else:
+            previous = numba.get_num_threads()
+            numba.set_num_threads(self.n_threads)
+            try:
+                out = _run_parallel(*args)
+            finally:
+                numba.set_num_threads(previous)
+        status, steps_done, n_rebuilds, worst = out[:4]
+        self._lists = dict(zip(_LIST_KEYS, out[4:]))
+        self.step_count += int(steps_done)
+        self.n_rebuilds += int(n_rebuilds)
+        if status != 0:
+            t_c = p.collision_time()
+            advice = (
+                f"time step Δt = {self.time_step:.3g} may be too large for k_n = {p.normal_stiffness:g}: "
+                f"flow-flow collision time t_c = {t_c:.3g}, recommended Δt = t_c/50 = {p.default_time_step():.3g}"
+            )
+            if status == 1:
+                what = f"overlap {worst:.3g} d exceeds overlap_limit = {self.overlap_limit} d"
+            else:
+                what = "a velocity or angular velocity became non-finite (or > 1e12)"
+            raise SimulationBlowUpError(
+                f"simulation blew up at step {self.step_count} (t = {self.time:.6g}): {what}; likely cause: "
+                f"{advice} (or overlapping initial particles / too soft contacts for the load)"
+            )
+
+    def max_overlap(self) -> float:
+        """Largest overlap d − r over all touching pairs (0 if none)."""
+        L = self._lists
+        return float(_max_overlap(self._x, self._base, L["ff_i"], L["ff_j"], L["ff_shift"], L["fb_i"],
+                                  L["fb_j"], L["fb_shift"], self.params.diameter))
+
+    def contact_count(self) -> tuple[int, int]:
+        """(flow–flow, flow–base) numbers of touching pairs."""
+        cb = self._contact_table()[2]
+        nb = int(cb.sum())
+        return int(cb.size - nb), nb
+
+    def snapshot(self) -> Snapshot:
+        """Copy of the current state with the contact list (forces evaluated at this state)."""
+        ci, cj, cb, force, branch, point, _, _ = self._contact_table()
+        contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
+        return Snapshot(
+            time=self.time, positions=wrap(self._x, self.box), velocities=self._v.copy(),
+            angular_velocities=self._w.copy(), contacts=contacts, box=self.box, mass=self.params.mass,
+            diameter=self.params.diameter,
+        )
+
+    def energies(self) -> dict[str, float]:
+        """Energies of the current state.
+
+        Returns
+        -------
+        dict
+            ``kinetic`` ½ m Σ v², ``rotational`` ½ I Σ ω², ``elastic`` Σ (½ k_n δ² + ½ k_t |ξ|²),
+            ``potential`` −m g_z Σ z (relative to z = 0; the x, y components of gravity do work
+            that is not counted, the box being periodic there) and ``total``.
+        """
+        p = self.params
+        energy = self._contact_table()[6]
+        kinetic = 0.5 * p.mass * float(np.sum(self._v**2))
+        rotational = 0.5 * p.moment_of_inertia * float(np.sum(self._w**2))
+        elastic = float(np.sum(energy))
+        potential = -p.mass * float(self.gravity[2]) * float(np.sum(self._x[:, 2]))
+        return {
+            "kinetic": kinetic, "rotational": rotational, "elastic": elastic, "potential": potential,
+            "total": kinetic + rotational + elastic + potential,
+        }
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Everything needed to continue bit-identically (copies)."""
+        state = {
+            "positions": self._x.copy(), "velocities": self._v.copy(), "angular_velocities": self._w.copy(),
+            "forces": self._f.copy(), "torques": self._tq.copy(), "reference_positions": self._ref.copy(),
+            "base_positions": self._base.copy(),
+            "step_count": np.array(self.step_count, dtype=np.int64),
+            "time": np.array(self.time), "time_step": np.array(self.time_step),
+            "n_threads": np.array(self.n_threads, dtype=np.int64),
+        }
+        for k in _LIST_KEYS:
+            state["list_" + k] = self._lists[k].copy()
+        return state
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore a :meth:`get_state` dictionary exactly (same N, base, box and Δt)."""
+        required = ["positions", "velocities", "angular_velocities", "forces", "torques", "reference_positions",
+                    "step_count"] + ["list_" + k for k in _LIST_KEYS]
+        missing = [k for k in required if k not in state]
+        if missing:
+            raise ValueError(f"state is missing {missing}")
+        n = self.n_particles
+        for k in ("positions", "velocities", "angular_velocities", "forces", "torques", "reference_positions"):
+            if np.shape(state[k]) != (n, 3):
+                raise ValueError(f"state[{k!r}] must have shape ({n}, 3), got {np.shape(state[k])}")
+        if "time_step" in state and float(state["time_step"]) != self.time_step:
+            raise ValueError(f"state time_step {float(state['time_step'])} differs from this system's {self.time_step}")
+        if "base_positions" in state and not np.array_equal(np.asarray(state["base_positions"]), self._base):
+            raise ValueError("state base_positions differ from this system's base")
+        lists = {k: np.ascontiguousarray(np.array(state["list_" + k], dtype=_LIST_DTYPES[k[3:]])) for k in _LIST_KEYS}
+        for kind in ("ff", "fb"):
+            m = lists[kind + "_j"].shape[0]
+            if lists[kind + "_off"].shape != (n + 1,) or lists[kind + "_off"][-1] != m or any(
+                lists[f"{kind}_{k}"].shape[0] != m for k in ("i", "shift", "hist", "last")
+            ):
+                raise ValueError(f"state neighbour list {kind!r} is inconsistent (offsets, rows, partners differ)")
+        self._x[:] = state["positions"]
+        self._v[:] = state["velocities"]
+        self._w[:] = state["angular_velocities"]
+        self._f[:] = state["forces"]
+        self._tq[:] = state["torques"]
+        self._ref[:] = state["reference_positions"]
+        self._lists = lists
+        self._fbuf[:] = 0.0
+        self._tbuf[:] = 0.0
+        self.step_count = int(state["step_count"])
+

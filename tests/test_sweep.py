@@ -1,0 +1,101 @@
+"""Sweeps over (θ, N): serial, local processes and a Dask LocalCluster give identical results."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dem_reference.chute import ChuteParams
+from dem_reference.sweep import SweepTask, run_sweep, sweep_tasks
+from rheology.profiles import Profiles
+
+# Tiny runs of ~600 steps: the detector is made permissive so that the runs are declared
+# steady after 0.04 time units and averaged over 0.02 (this tests the machinery, not physics).
+TINY = ChuteParams(n_flow=60, box=(4.0, 4.0), seed=3, sample_interval=0.01, steady_window=0.04,
+                   drift_tolerance=1e6, averaging_time=0.02, max_time=1.0,
+                   snapshot_interval=0.0025)
+THETAS = (22.0, 26.0)
+N_FLOWS = (50, 60)
+
+
+def _tasks(directory):
+    return sweep_tasks(THETAS, N_FLOWS, TINY, directory, checkpoint_every=None)
+
+
+def _read_all(outcomes):
+    out = {}
+    for outcome in outcomes:
+        assert outcome.status == "steady", outcome
+        profiles = Profiles.read(outcome.profiles_path)
+        out[outcome.name] = profiles
+    return out
+
+
+def _assert_same(a, b):
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert a[name].names == b[name].names
+        for set_name in a[name].names:
+            left, right = a[name][set_name], b[name][set_name]
+            assert left.keys() == right.keys()
+            for field in left.keys():
+                np.testing.assert_array_equal(left[field], right[field], err_msg=f"{name}/{field}")
+        for key in ("theta_deg", "n_flow", "seed", "status", "n_snapshots", "steady_time"):
+            assert a[name].provenance[key] == b[name].provenance[key]
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("serial")
+    outcomes = run_sweep(_tasks(directory), workers=1, progress=False)
+    return outcomes, _read_all(outcomes)
+
+
+def test_sweep_covers_the_product_and_runs_differ(serial):
+    outcomes, profiles = serial
+    assert [(o.theta_deg, o.n_flow) for o in outcomes] == [(t, n) for t in THETAS for n in N_FLOWS]
+    # mass: ∫ρ dz = N m/(lx ly) for each run (different N give different profiles)
+    for outcome in outcomes:
+        w1 = profiles[outcome.name].width(1.0)
+        mass = np.trapezoid(w1["density"], w1["z"])
+        assert mass == pytest.approx(outcome.n_flow / 16.0, rel=1e-6)
+
+
+def test_dask_local_cluster_equals_serial(serial, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    _, reference = serial
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  memory_limit="1GiB", dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        outcomes = run_sweep(_tasks(tmp_path), scheduler=client, progress=False)
+    _assert_same(reference, _read_all(outcomes))
+
+
+def test_process_pool_equals_serial_and_resume_reuses_results(serial, tmp_path):
+    _, reference = serial
+    outcomes = run_sweep(_tasks(tmp_path), workers=2, progress=False)
+    _assert_same(reference, _read_all(outcomes))
+    again = run_sweep(_tasks(tmp_path), workers=1, progress=False)  # finished: from checkpoints
+    assert [o.wall_time for o in again] == [o.wall_time for o in outcomes]
+    _assert_same(reference, _read_all(again))
+
+
+def test_bad_sweeps(tmp_path):
+    tasks = _tasks(tmp_path)
+    with pytest.raises(ValueError, match="workers"):
+        run_sweep(tasks, workers=0, progress=False)
+    with pytest.raises(ValueError, match="unique"):
+        run_sweep([tasks[0], tasks[0]], progress=False)
+    with pytest.raises(ValueError, match="empty sweep"):
+        sweep_tasks([], [60], TINY, tmp_path)
+    with pytest.raises(ValueError, match="threads_per_task"):
+        SweepTask(TINY, "x", str(tmp_path), threads_per_task=0)
+    with pytest.raises(ValueError, match="name"):
+        SweepTask(TINY, "a/b", str(tmp_path))
+
+
+def test_cli_rejects_particle_numbers_without_inclinations(capsys):
+    from solver.cli import main
+
+    assert main(["dem", "--sweep-n-flow", "600", "--no-progress"]) == 2
+    assert "--sweep-n-flow needs --sweep-theta-deg" in capsys.readouterr().err

@@ -1,7 +1,8 @@
 """Built-in DEM of steady chute flow (paper Sec. II) and coarse graining.
 
 Engine: :class:`ContactParams`, :class:`DEMSystem` (numba step loop), :class:`Snapshot`,
-:class:`Contacts`, :class:`SnapshotAccumulator`. Chute layer: :class:`ChuteParams`,
+:class:`Contacts`, :class:`SnapshotAccumulator`; snapshots streamed to HDF5
+(:class:`SnapshotWriter`, :func:`read_snapshots`, :func:`count_snapshots`). Chute layer: :class:`ChuteParams`,
 :func:`run_chute` (insertion → steady state → averaging window, checkpoint/restart),
 :class:`ChuteResult`, the rough base (:func:`make_rough_base`) and LAMMPS data files
 (:func:`read_data`, :func:`write_data`). See ``docs/dem.md``.
@@ -23,6 +24,10 @@ _EXPORTS = {
     "Snapshot": "snapshot",
     "Contacts": "snapshot",
     "SnapshotAccumulator": "snapshot",
+    "SnapshotWriter": "snapshot_io",
+    "SnapshotFileError": "snapshot_io",
+    "read_snapshots": "snapshot_io",
+    "count_snapshots": "snapshot_io",
     # chute layer
     "BaseParams": "base",
     "BaseRoughness": "base",

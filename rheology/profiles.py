@@ -118,6 +118,9 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "reduced_kinetic_stress": FieldSpec((3, 3), _STRESS,
                                         "kinetic stress with xx reduced by rho gamma_dot^2 w^2/3 "
                                         "(Eq 34)"),
+    "kinetic_stress_star": FieldSpec((3, 3), _STRESS,
+                                     "kinetic stress with v* = v_i - V(z_i) against a reference "
+                                     "velocity profile at the particle positions (Eq 33)"),
     "momentum_flux": FieldSpec((3, 3), _STRESS, "sum m v v W, time averaged (Eq 10c before "
                                                 "subtracting rho V V)"),
     "pressure": FieldSpec((), _STRESS, "pressure p = tr(stress)/3 (Eq 10b)"),
@@ -125,12 +128,14 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "granular_temperature": FieldSpec((), "g d", "T_g = tr(sigma^k)/(3 rho) (Eq 14)"),
     "reduced_granular_temperature": FieldSpec(
         (), "g d", "T'_g = (sigma^k'_xx + sigma^k_yy + sigma^k_zz)/(3 rho) (Sec. V A)"),
-    "kinetic_temperature": FieldSpec((), "m g d", "T_B = tr(sigma^k)/(3 n), n = rho/m (Sec. III C)"),
+    "kinetic_temperature": FieldSpec((), "m g d",
+                                     "T_B = tr(sigma^k)/(3 n), n = rho/m (Sec. III C)"),
     "fabric": FieldSpec((3, 3), _NONE, "fabric tensor F (Eq 15)"),
     "coordination_number": FieldSpec((), _NONE, "Z = tr(F)/nu (Eq 16)"),
     "shear_rate": FieldSpec((), _RATE, "gamma_dot = dV_x/dz; DEM: centred differences (Eq 38)"),
     "shear_rate_analytic": FieldSpec(
-        (), _RATE, "dV_x/dz from the kernel's analytic derivative, (rho dj_x/dz - j_x drho/dz)/rho^2"),
+        (), _RATE,
+        "dV_x/dz from the kernel's analytic derivative, (rho dj_x/dz - j_x drho/dz)/rho^2"),
     "density_gradient": FieldSpec((), "m d^-4", "d rho/dz from the kernel derivative"),
     "momentum_density_gradient": FieldSpec((3,), f"m d^-4 {_VELOCITY}",
                                            "dj/dz from the kernel derivative"),

@@ -247,6 +247,24 @@ def test_streaming_state_roundtrip_and_compute(tmp_path):
     prov = full.profiles(provenance={"seed": 3}).provenance
     assert prov["n_snapshots"] == 3 and prov["seed"] == 3
     assert prov["snapshot_interval"] == pytest.approx(0.1)
+    # a checkpoint of the earlier layout (one g_moments, full step histogram) still resumes
+    from dem_reference.coarse_graining.accumulator import _OLD_CONTACT_ORDER
+
+    order = _OLD_CONTACT_ORDER
+    g = np.concatenate([state["g_flow_moments"], state["g_base_moments"]], axis=2)
+    old = {k: v for k, v in state.items()
+           if k not in ("w_moments", "s_moments", "g_flow_moments", "g_base_moments")}
+    old["w_moments"] = np.concatenate([state["w_moments"], state["s_moments"][:, :, order]],
+                                      axis=2)
+    old["d2_moments"] = state["d2_moments"][:, :, order]
+    old["g_moments"] = g[:, :, order]
+    old["steps"] = (state["steps"] + g[:, 0, :])[:, order]
+    upgraded = CoarseGraining(**kwargs)
+    upgraded.set_state(old)
+    for s in snaps[1:]:
+        upgraded.accumulate(s)
+    np.testing.assert_allclose(upgraded.fields(1.0)["contact_stress"],
+                               full.fields(1.0)["contact_stress"], rtol=1e-12, atol=1e-12)
     other = CoarseGraining(**{**kwargs, "widths": (0.05,)})
     with pytest.raises(ValueError, match="different configuration"):
         other.set_state(state)
@@ -332,3 +350,51 @@ def test_two_threads_match_one_thread():
                                    atol=1e-13 * np.abs(results[0][key]).max())
     with pytest.raises(ValueError, match="n_threads must be an integer"):
         CoarseGraining(box=box, z_min=0, z_max=1, n_threads=0)
+
+
+def test_eq33_kinetic_stress_star_is_scale_independent():
+    """Two passes: V(z) from a first pass, then v* = v_i − V(z_i) (Eq 33): σ^k*_xx is the
+    thermal ρ T for every w, while σ^k_xx grows by ρ γ̇² w²/3."""
+    rng = np.random.default_rng(21)
+    box, height, thermal = (10.0, 10.0), 30.0, 0.1
+    snaps = shear_flow_snapshots(rng, 60, 3000, box, height, 1.0, thermal)
+    kwargs = dict(box=box, z_min=0, z_max=height, widths=(0.05, 1.0), descriptors=False)
+    first = CoarseGraining(**kwargs)
+    for s in snaps:
+        first.accumulate(s)
+    second = CoarseGraining(**kwargs, reference_velocity=first.profiles())
+    for s in snaps:
+        second.accumulate(s)
+    density = 3000 / (box[0] * box[1] * height)
+    for w in (0.05, 1.0):
+        f = second.fields(w)
+        bulk = (f["z"] > 5) & (f["z"] < height - 5)
+        star = f["kinetic_stress_star"][bulk].mean(axis=0)
+        assert star[0, 0] == pytest.approx(density * thermal**2, rel=0.05)
+        assert star[2, 2] == pytest.approx(density * thermal**2, rel=0.05)
+        assert abs(star[0, 2]) < 0.05 * density * thermal**2
+    state = second.get_state()
+    again = CoarseGraining(**kwargs, reference_velocity=first.profiles())
+    again.set_state(state)
+    np.testing.assert_array_equal(again.fields(1.0)["kinetic_stress_star"],
+                                  second.fields(1.0)["kinetic_stress_star"])
+    with pytest.raises(ValueError, match="different configuration"):
+        CoarseGraining(**kwargs).set_state(state)
+    with pytest.raises(ValueError, match="reference_velocity must be Profiles"):
+        CoarseGraining(**kwargs, reference_velocity=object())
+
+
+def test_contacts_below_the_grid_still_count():
+    """End points below z_min − c (bin 0 of the step histogram) keep G = 1 on the grid."""
+    n, box = 5, (1.0, 1.0)
+    snap = static_column(n, box)
+    full = CoarseGraining(box=box, z_min=-2.5, z_max=8, widths=(0.05, 1.0))
+    cut = CoarseGraining(box=box, z_min=3.0, z_max=8, widths=(0.05, 1.0))
+    for cg in (full, cut):
+        cg.accumulate(snap)
+    for w in (0.05, 1.0):
+        a, b = full.fields(w), cut.fields(w)
+        overlap = a["z"] >= 3.0 - 1e-9
+        np.testing.assert_allclose(b["contact_stress"], a["contact_stress"][overlap],
+                                   atol=1e-12)
+        np.testing.assert_allclose(b["density"], a["density"][overlap], atol=1e-12)

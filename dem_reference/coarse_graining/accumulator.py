@@ -90,7 +90,8 @@ class CoarseGrainingParams:
         object.__setattr__(self, "box", box)
         for name in ("z_min", "z_max"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(value):
+            numeric = isinstance(value, (int, float, np.integer, np.floating))
+            if not numeric or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         if not self.z_max > self.z_min:
@@ -139,6 +140,37 @@ class CoarseGrainingParams:
         return self.z_min + self.dz * np.arange(n)
 
 
+# contact-quantity order of the earlier layout: flow stress 0-8, base stress 9-17, fabric 18-23
+_OLD_CONTACT_ORDER = np.r_[mo.C_FLOW:mo.C_FLOW + 9, mo.C_BASE:mo.C_BASE + 9,
+                           mo.C_FABRIC:mo.C_FABRIC + 6]
+
+
+def _upgrade_state(state: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Convert a state with ``w_moments`` (nb, 7|8, 37), ``g_moments`` and a full step
+    histogram (the earlier layout) to the current one."""
+    old_w = np.asarray(state["w_moments"], dtype=float)
+    old_g = np.asarray(state["g_moments"], dtype=float)
+    if old_w.ndim != 3 or old_w.shape[2] != 37 or old_g.shape[2:] != (24,):
+        raise ValueError("coarse-graining state has an unknown layout: w_moments "
+                         f"{old_w.shape}, g_moments {old_g.shape}")
+    new = {k: v for k, v in state.items() if k not in ("w_moments", "g_moments")}
+    contact = np.zeros(old_w.shape[:2] + (24,))
+    contact[:, :, _OLD_CONTACT_ORDER] = old_w[:, :, 13:]
+    new["w_moments"] = old_w[:, : mo.N_POWERS_W, :13]
+    new["s_moments"] = contact[:, : mo.N_POWERS_W]
+    d2 = np.zeros_like(np.asarray(state["d2_moments"], dtype=float))
+    d2[:, :, _OLD_CONTACT_ORDER] = state["d2_moments"]
+    new["d2_moments"] = d2[:, : mo.N_POWERS_W]
+    g = np.zeros_like(old_g)
+    g[:, :, _OLD_CONTACT_ORDER] = old_g
+    new["g_flow_moments"] = g[:, :, : mo.N_FLOW_CHARGES]
+    new["g_base_moments"] = g[:, :, mo.N_FLOW_CHARGES:]
+    steps = np.zeros_like(np.asarray(state["steps"], dtype=float))
+    steps[:, _OLD_CONTACT_ORDER] = state["steps"]
+    new["steps"] = steps - g[:, 0, :]  # now only end points below the range (bin 0)
+    return new
+
+
 class CoarseGraining:
     """Laterally and time-averaged coarse graining of flow particles and contacts.
 
@@ -148,18 +180,24 @@ class CoarseGraining:
         See :class:`CoarseGrainingParams`.
     descriptors : bool
         Add the objective descriptors of σ, σ^c, σ^k and F (``rheology.tensors``).
+    reference_velocity : Profiles, optional
+        Velocity profiles V(z) per width (e.g. ``profiles()`` of a first pass over the
+        same snapshots). If given, also accumulates the kinetic stress with fluctuations
+        against V at the particle positions, v*_i = v_i − V(z_i) (Eq 33),
+        ``kinetic_stress_star`` — the paper's "preparation step to obtain V".
     n_threads : int
         numba threads (and moment buffer slots). Default 1: single-threaded kernels; the
-        per-snapshot work is small (~1 ms for N = 2000) and two-thread parallel regions
-        cost more than they save on a loaded machine (``docs/performance.md``).
+        per-snapshot work is small (~0.3 ms for N = 2000) and two-thread parallel regions
+        stall on a loaded machine (``docs/performance.md``).
 
     Notes
     -----
-    Cost per snapshot O(N + M) (adds 8 polynomial moments per particle and contact end
-    point into z bins, whatever the widths); ``profiles()`` then costs
-    O(n_grid × c/b) per width. Threads: the moment buffers have one slot per numba thread at
-    construction; each thread owns fixed index ranges, so results are reproducible for a
-    given thread count.
+    Cost per snapshot O(N + M), whatever the widths: each particle adds 7-8 powers of its
+    position inside a z bin for its own quantities and for the summed charges of its
+    contacts (``moments.py``); ``profiles()`` then costs O(n_grid × c/b) per width. Each
+    thread slot owns fixed index ranges, so results are reproducible for a given thread
+    count. Ratios (velocity, kinetic stress, temperatures, Z, I) are formed from the
+    time-averaged linear fields, see ``fields.py`` and ``docs/data-format.md``.
 
     Examples
     --------
@@ -169,7 +207,8 @@ class CoarseGraining:
     """
 
     def __init__(self, box, z_min, z_max, dz=0.05, widths=(0.05, 1.0), kernel="lucy",
-                 mass=1.0, diameter=1.0, theta=None, descriptors=True, n_threads=1):
+                 mass=1.0, diameter=1.0, theta=None, descriptors=True, n_threads=1,
+                 reference_velocity=None):
         self.params = CoarseGrainingParams(box=box, z_min=z_min, z_max=z_max, dz=dz,
                                            widths=widths, kernel=kernel, mass=mass,
                                            diameter=diameter, theta=theta)
@@ -194,7 +233,28 @@ class CoarseGraining:
                              f"got {n_threads!r}")
         self.n_threads = int(n_threads)
         self._slots = self.n_threads
+        self._reference = self._reference_profiles(reference_velocity)
         self.reset()
+
+    def _reference_profiles(self, reference) -> list[tuple[np.ndarray, np.ndarray]] | None:
+        """(z, V) per width, finite points only, from a ``Profiles``; None if not given."""
+        if reference is None:
+            return None
+        out = []
+        for w in self.params.widths:
+            try:
+                profile = reference.width(w)
+                z = np.asarray(profile["z"], dtype=float)
+                velocity = np.asarray(profile["velocity"], dtype=float)
+            except (AttributeError, KeyError) as exc:
+                raise ValueError(f"reference_velocity must be Profiles with a velocity profile "
+                                 f"for every width {self.params.widths}: {exc}") from None
+            finite = np.isfinite(velocity).all(axis=1)
+            if finite.sum() < 2:
+                raise ValueError(f"reference_velocity for w = {w} has fewer than 2 finite "
+                                 "points")
+            out.append((z[finite], velocity[finite]))
+        return out
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -208,6 +268,8 @@ class CoarseGraining:
                                          - mo.N_FLOW_CHARGES))
         self._steps = np.zeros((self._slots, self._n_bins, mo.N_CONTACT_QUANTITIES))
         self._charges = np.zeros((self._slots, 0, mo.N_FLOW_CHARGES))  # per-particle scratch
+        n_star = 0 if self._reference is None else len(self.params.widths)
+        self._star = np.zeros((n_star, self._n_bins, mo.N_POWERS_W, 6))
         self._n_snapshots = 0
         self._time_first = math.nan
         self._time_last = math.nan
@@ -224,7 +286,11 @@ class CoarseGraining:
         return self._z.copy()
 
     def _config(self) -> str:
-        return json.dumps(asdict(self.params), sort_keys=True)
+        config = asdict(self.params)
+        if self._reference is not None:  # (absent otherwise: older checkpoints stay valid)
+            config["reference_velocity"] = [np.concatenate([z, v.ravel()]).tolist()
+                                            for z, v in self._reference]
+        return json.dumps(config, sort_keys=True)
 
     def get_state(self) -> dict[str, np.ndarray]:
         """Accumulated sums as a dict of arrays (for checkpoints; see ``set_state``)."""
@@ -241,10 +307,17 @@ class CoarseGraining:
             "time_first": np.array(self._time_first),
             "time_last": np.array(self._time_last),
             "n_particles": np.array(self._n_particles, dtype=np.int64),
+            **({"star_moments": self._star.copy()} if self._reference is not None else {}),
         }
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None:
-        """Restore sums from ``get_state`` of an accumulator with the same configuration."""
+        """Restore sums from ``get_state`` of an accumulator with the same configuration.
+
+        States of the earlier single-``g_moments`` layout (development versions of
+        2026-12-13, kept in some checkpoints) are converted (``_upgrade_state``).
+        """
+        if "g_moments" in state and "g_flow_moments" not in state:
+            state = _upgrade_state(state)
         required = ("config", "w_moments", "s_moments", "d2_moments", "g_flow_moments",
                     "g_base_moments", "steps", "n_snapshots", "time_first", "time_last",
                     "n_particles")
@@ -277,6 +350,12 @@ class CoarseGraining:
         self._time_first = float(state["time_first"])
         self._time_last = float(state["time_last"])
         self._n_particles = int(state["n_particles"])
+        if self._reference is not None:
+            star = np.asarray(state.get("star_moments", np.zeros(0)), dtype=float)
+            if star.shape != self._star.shape:
+                raise ValueError(f"coarse-graining state 'star_moments' has shape {star.shape}, "
+                                 f"expected {self._star.shape}")
+            self._star[...] = star
 
     # ------------------------------------------------------------ accumulation
     def _check(self, snapshot):
@@ -357,6 +436,12 @@ class CoarseGraining:
         else:
             with _threads(self.n_threads):
                 mo.accumulate_snapshot(*args)
+        if self._reference is not None:
+            for k, (z_ref, v_ref) in enumerate(self._reference):
+                fluctuation = velocity - np.column_stack(
+                    [np.interp(z, z_ref, v_ref[:, a]) for a in range(3)])
+                mo.accumulate_fluctuations(z, fluctuation, p.mass, self._z_lo,
+                                           1.0 / self._bin_size, self._star[k])
         time = float(getattr(snapshot, "time", math.nan))
         if self._n_snapshots == 0:
             self._time_first = time
@@ -375,6 +460,7 @@ class CoarseGraining:
             raise ValueError(f"width {width!r} was not configured; widths: {self.params.widths}")
         p = self.params
         w = p.widths[matches[0]]
+        star = None if self._reference is None else self._star[matches[0]]
         with _threads(self.n_threads):
             return profile_fields(
                 kernel=self._kernel, width=w, bin_size=self._bin_size,
@@ -384,7 +470,7 @@ class CoarseGraining:
                                          axis=2),
                 steps=self._steps.sum(axis=0), area=p.box[0] * p.box[1],
                 n_snapshots=self._n_snapshots, mass=p.mass, diameter=p.diameter,
-                descriptors=self.descriptors, parallel=self.n_threads > 1)
+                descriptors=self.descriptors, parallel=self.n_threads > 1, star_moments=star)
 
     def provenance(self) -> dict[str, Any]:
         """What the profiles were computed from (root attributes of the profiles file)."""
@@ -430,5 +516,7 @@ class CoarseGraining:
         """Profiles of a single snapshot (does not touch this object's accumulated state)."""
         single = CoarseGraining(**asdict(self.params), descriptors=self.descriptors,
                                 n_threads=self.n_threads)
+        single._reference = self._reference
+        single.reset()
         single.accumulate(snapshot)
         return single.profiles(provenance)

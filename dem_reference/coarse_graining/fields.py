@@ -71,7 +71,8 @@ def profile_fields(*, kernel: Kernel, width: float, bin_size: float, grid_bins: 
                    d2_moments: np.ndarray,
                    g_moments: np.ndarray, steps: np.ndarray, area: float, n_snapshots: int,
                    mass: float, diameter: float, descriptors: bool = True,
-                   parallel: bool = True) -> dict[str, np.ndarray]:
+                   parallel: bool = True, star_moments: np.ndarray | None = None
+                   ) -> dict[str, np.ndarray]:
     """Evaluate every profile field of one width from thread-reduced moments.
 
     Parameters
@@ -98,6 +99,9 @@ def profile_fields(*, kernel: Kernel, width: float, bin_size: float, grid_bins: 
         Also compute the objective descriptors (needs ``rheology.tensors``).
     parallel : bool
         Use the multi-threaded convolution.
+    star_moments : ndarray, shape (nb, 7, 6), optional
+        Moments of m v* v* (v* against a reference V(z_i), Eq 33): adds
+        ``kinetic_stress_star``.
 
     Returns
     -------
@@ -157,7 +161,8 @@ def profile_fields(*, kernel: Kernel, width: float, bin_size: float, grid_bins: 
     coordination = _divide(np.trace(fabric, axis1=1, axis2=2), volume_fraction, occupied)
     positive = occupied & (pressure > 0)
     inertial = _divide(shear_rate * diameter * np.sqrt(particle_density),
-                       np.sqrt(np.where(positive, pressure, 1.0)), positive & np.isfinite(shear_rate))
+                       np.sqrt(np.where(positive, pressure, 1.0)),
+                       positive & np.isfinite(shear_rate))
 
     fields = {
         "z": z,
@@ -184,6 +189,8 @@ def profile_fields(*, kernel: Kernel, width: float, bin_size: float, grid_bins: 
         "momentum_density_gradient": momentum_gradient,
         "inertial_number": inertial,
     }
+    if star_moments is not None:
+        fields["kinetic_stress_star"] = _symmetric(conv(star_moments, "w1"))
     if descriptors:
         for name in TENSOR_DESCRIPTOR_SOURCES:
             fields.update(_descriptors(name, fields[name]))

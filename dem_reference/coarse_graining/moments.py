@@ -17,11 +17,12 @@ Contact line integrals (Eqs 10d-e, 15) use
 ``∫_0^1 W1(z − z_i + s z_ij) ds = [G(z − z_j) − G(z − z_i)]/z_ij``: a charge +Q/z_ij at
 z_j and −Q/z_ij at z_i with kernel G, where G = 1 beyond the support is a step histogram
 (cumulative sum at the end) — for end points inside the binned range that histogram is
-just the δ^0 moment of the G set, so ``steps`` only holds end points below the range. Flow-flow end points are particle centres, so the charges are
-first summed per particle (``scatter_contacts``) and deposited once per particle
-(``gather_particles``): O(M) scalar adds plus O(N) moment deposits. Near-horizontal segments
-(|z_ij| < tau) instead add Q at the midpoint with kernel W1 and Q z_ij²/24 with kernel W1''
-(Taylor series), avoiding the cancellation of the difference quotient.
+just the δ^0 moment of the G set, so ``steps`` only holds end points below the range.
+Flow-flow end points are particle centres, so the charges are first summed per particle
+(``scatter_contacts``) and deposited once per particle (``gather_particles``): O(M) scalar
+adds plus O(N) moment deposits. Near-horizontal segments (|z_ij| < tau) instead add Q at
+the midpoint with kernel W1 and Q z_ij²/24 with kernel W1'' (Taylor series), avoiding the
+cancellation of the difference quotient.
 
 Layout of the moment buffers (per thread t, bin j, power m, quantity q):
 
@@ -31,8 +32,7 @@ Layout of the moment buffers (per thread t, bin j, power m, quantity q):
 * ``s_moments`` (kernel W1) and ``d2_moments`` (kernel W1''; m < 7) for near-horizontal
   segments, ``g_flow`` and ``g_base`` (kernel G, m < 8; quantities 0-14 and 15-23) and
   ``steps[t, j, q]`` (charges of end points below the binned range, all in bin 0): the
-  24 contact
-  quantities, q = 0-8 flow-flow f_a r_b (row-major a, b), 9-14 fabric 𝒱 n n (xx, yy, zz,
+  24 contact quantities, q = 0-8 flow-flow f_a r_b (row-major a, b), 9-14 fabric 𝒱 n n (xx, yy, zz,
   xy, xz, yz; flow-flow pairs counted twice as Eq 15 sums over ordered pairs), 15-23
   flow-base f_a a_b.
 """
@@ -60,6 +60,7 @@ __all__ = [
     "accumulate_snapshot_serial",
     "scatter_contacts",
     "check_snapshot",
+    "accumulate_fluctuations",
     "gather_particles",
     "convolve",
     "convolve_serial",
@@ -315,6 +316,28 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
             pm = powers[m]
             for q in range(N_FLOW_CHARGES):
                 row[m, q] += pm * total[q]
+
+
+@njit(cache=True)
+def accumulate_fluctuations(z, fluctuation, mass, z_lo, inv_b, moments):
+    """moments[j, m, q] += m v*_a v*_b δ^m (q: xx, yy, zz, xy, xz, yz) for Eq 33.
+
+    ``fluctuation`` (N, 3) is v_i − V(z_i) against a reference velocity profile.
+    """
+    nb = moments.shape[0]
+    values = np.empty(6)
+    for i in range(z.shape[0]):
+        j, delta = _locate(z[i], z_lo, inv_b, nb)
+        if j < 0 or j >= nb:
+            continue
+        ux, uy, uz = fluctuation[i, 0], fluctuation[i, 1], fluctuation[i, 2]
+        values[0] = ux * ux
+        values[1] = uy * uy
+        values[2] = uz * uz
+        values[3] = ux * uy
+        values[4] = ux * uz
+        values[5] = uy * uz
+        _add_moments(moments, j, delta, values, mass, 0, 6)
 
 
 @njit(parallel=True, cache=True)

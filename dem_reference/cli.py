@@ -33,7 +33,10 @@ SUMMARY_NAME = "summary.json"
 
 _EPILOG = """\
 files in --output: checkpoint.h5 (restart; continue with --resume), result.h5 (status,
-time series, final state), summary.json. Exit code 0 if the run reached a steady state and
+time series, final state), summary.json, and profiles.h5 (coarse-grained depth profiles at
+the --cg-widths, rheology.profiles schema) if the run reached a steady state — none
+otherwise. --snapshots PATH also streams every snapshot of the averaging window to PATH
+(dem_reference.snapshot_io). Exit code 0 if the run reached a steady state and
 averaged it, 1 if it ended accelerating, arrested or unsteady, 130 if interrupted (a
 checkpoint is written first).
 """
@@ -62,6 +65,20 @@ def add_dem_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--initial", type=Path, default=None, metavar="DATA",
                         help="start from a LAMMPS data file (atom_style sphere; type 1 flow, 2 base)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    detector = parser.add_argument_group("steady-state detector (docs/dem.md; defaults of ChuteParams)")
+    detector.add_argument("--sample-interval", type=float, default=None,
+                          help="time between detector samples (default 1)")
+    detector.add_argument("--steady-window", type=float, default=None,
+                          help="detector window W (default 100)")
+    detector.add_argument("--drift-tolerance", type=float, default=None,
+                          help="accepted relative drift of E and u over W (default 0.05)")
+    output = parser.add_argument_group("coarse graining and snapshots")
+    output.add_argument("--cg-widths", type=float, nargs="+", default=[0.05, 1.0], metavar="W",
+                        help="coarse-graining widths w of profiles.h5 (default 0.05 1.0)")
+    output.add_argument("--dz", type=float, default=0.05,
+                        help="grid spacing of the profiles (default 0.05)")
+    output.add_argument("--snapshots", type=Path, default=None, metavar="PATH",
+                        help="also stream every snapshot of the averaging window to this HDF5 file")
 
 
 def register(subparsers) -> None:
@@ -106,6 +123,10 @@ def params_from_args(args: argparse.Namespace):
         kwargs["n_flow"] = n_flow
     if box is not None:
         kwargs["box"] = box
+    for name in ("sample_interval", "steady_window", "drift_tolerance"):
+        value = getattr(args, name, None)
+        if value is not None:
+            kwargs[name] = value
     return ChuteParams(**kwargs)
 
 
@@ -115,12 +136,32 @@ def default_output(params) -> Path:
 
 
 def build_accumulators(args: argparse.Namespace, params) -> list:
-    """Accumulators fed by a ``chute dem`` run (coarse graining adds its accumulator here)."""
-    return []
+    """Accumulators fed by a ``chute dem`` run, built before it (bad options fail at once).
+
+    A :class:`~dem_reference.coarse_graining.CoarseGraining` for the chute box
+    (``--cg-widths``, ``--dz``; :func:`~dem_reference.profiles_run.make_coarse_graining`),
+    then, with ``--snapshots PATH``, a :class:`~dem_reference.snapshot_io.SnapshotWriter`.
+    The order is part of the checkpoint: resume with the same options.
+    """
+    from .profiles_run import make_coarse_graining
+    from .snapshot_io import SnapshotWriter
+
+    accumulators = [make_coarse_graining(params, widths=args.cg_widths, dz=args.dz)]
+    if args.snapshots is not None:
+        if args.snapshots.exists() and not args.resume:
+            raise ValueError(f"--snapshots {args.snapshots} already exists: pass --resume to continue the run "
+                             f"that wrote it, or remove it")
+        if args.snapshots.is_dir():
+            raise ValueError(f"--snapshots {args.snapshots} is a directory; give a file path")
+        # on --resume the checkpoint's set_state truncates the file to what it counted; a
+        # resume without checkpoint (killed before the first one) starts the file over
+        accumulators.append(SnapshotWriter(args.snapshots, overwrite=args.resume))
+    return accumulators
 
 
-def _write_summary(path: Path, result) -> None:
+def _write_summary(path: Path, result, profiles_path=None) -> None:
     summary = {
+        "profiles": None if profiles_path is None else str(profiles_path),
         "status": result.status.value,
         "message": result.message,
         "steady_time": result.steady_time,
@@ -149,18 +190,40 @@ def _write_summary(path: Path, result) -> None:
 def run_dem(args: argparse.Namespace, accumulators=()):
     """Run one chute from parsed ``chute dem`` arguments, feeding ``accumulators``.
 
-    Writes ``checkpoint.h5``, ``result.h5`` and ``summary.json`` into the output directory
-    and returns the :class:`~dem_reference.chute.ChuteResult`.
+    Writes ``checkpoint.h5``, ``result.h5`` and ``summary.json`` into the output directory,
+    and ``profiles.h5`` from the first :class:`~dem_reference.coarse_graining.CoarseGraining`
+    among ``accumulators`` if the run is steady
+    (:func:`~dem_reference.profiles_run.write_run_profiles`; none otherwise, and
+    ``summary.json`` says ``"profiles": null``). Snapshot writers are closed at the end.
+    Returns the :class:`~dem_reference.chute.ChuteResult`.
     """
     from .chute import run_chute
+    from .coarse_graining import CoarseGraining
+    from .profiles_run import PROFILES_NAME, run_provenance, write_run_profiles
 
     params = params_from_args(args)
     output = args.output if args.output is not None else default_output(params)
-    result = run_chute(
-        params, list(accumulators), output=output, checkpoint_every=args.checkpoint_every,
-        resume=args.resume, progress=not args.no_progress, initial=args.initial,
-    )
-    _write_summary(Path(output) / SUMMARY_NAME, result)
+    accumulators = list(accumulators)
+    try:
+        result = run_chute(
+            params, accumulators, output=output, checkpoint_every=args.checkpoint_every,
+            resume=args.resume, progress=not args.no_progress, initial=args.initial,
+        )
+    finally:
+        for acc in accumulators:
+            if callable(getattr(acc, "close", None)):
+                acc.close()
+    profiles_path = None
+    coarse = [acc for acc in accumulators if isinstance(acc, CoarseGraining)]
+    if coarse:
+        provenance = run_provenance(result)
+        provenance.update({"run_name": Path(output).name, "label": Path(output).name,
+                           "initial_state": "random insertion at rest" if args.initial is None
+                           else f"LAMMPS data file {args.initial}"})
+        if getattr(args, "snapshots", None) is not None:
+            provenance["snapshot_file"] = str(args.snapshots)
+        profiles_path = write_run_profiles(coarse[0], result, Path(output) / PROFILES_NAME, provenance)
+    _write_summary(Path(output) / SUMMARY_NAME, result, profiles_path)
     return result
 
 
@@ -185,5 +248,14 @@ def _handle_dem(args: argparse.Namespace) -> int:
         t0, t1 = result.averaging_window
         print(f"steady at t = {result.steady_time:.1f}; averaged over [{t0:.1f}, {t1:.1f}] "
               f"with {result.n_snapshots} snapshots")
+    profiles = json.loads((Path(output) / SUMMARY_NAME).read_text()).get("profiles")
+    if profiles is not None:
+        print(f"profiles: {profiles}")
+    else:
+        print(f"no profiles file written: the run is {result.status.value}, not steady")
+    if getattr(args, "snapshots", None) is not None:
+        from .snapshot_io import count_snapshots
+
+        print(f"snapshots: {count_snapshots(args.snapshots) if args.snapshots.exists() else 0} in {args.snapshots}")
     print(f"wall time {result.wall_time:.1f} s, {result.steps_per_second:.3g} steps/s; results in {output}")
     return 0 if result.is_steady else 1

@@ -31,6 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+# shared with `chute dem` (grid, accumulator, provenance, profiles file of one run)
+from .profiles_run import coarse_graining_range, make_coarse_graining, run_provenance, write_run_profiles
+
 __all__ = [
     "SweepTask",
     "SweepOutcome",
@@ -42,11 +45,6 @@ __all__ = [
     "add_sweep_arguments",
     "handle_sweep_arguments",
 ]
-
-#: Volume fraction used only to estimate the flow height for the coarse-graining grid.
-_HEIGHT_ESTIMATE_VOLUME_FRACTION = 0.5
-#: Space kept above the estimated surface for the dilute surface layer and the kernel (d).
-_GRID_HEADROOM = 6.0
 
 
 @dataclass(frozen=True)
@@ -179,41 +177,16 @@ def bagnold_initial_configuration(params, volume_fraction: float = 0.55, scale: 
     return InitialConfiguration(config.base_positions, config.flow_positions, velocity, None)
 
 
-def coarse_graining_range(params, dz: float = 0.05) -> tuple[float, float]:
-    """(z_min, z_max) of the coarse-graining grid of a run: from below the base surface
-    (z = 0; base centres lie in [−t, 0]) to well above the estimated flow surface."""
-    lx, ly = params.box
-    height = params.n_flow * (math.pi / 6.0) / (lx * ly * _HEIGHT_ESTIMATE_VOLUME_FRACTION)
-    z_min = -1.0
-    steps = math.ceil((height + _GRID_HEADROOM - z_min) / dz)
-    return z_min, z_min + steps * dz
-
-
 def _provenance(task: SweepTask, result) -> dict[str, Any]:
-    params = result.params
-    out = {
-        "theta_deg": float(params.theta_deg),
-        "n_flow": int(params.n_flow),
-        "seed": int(params.seed),
-        "box": [float(v) for v in params.box],
-        "status": result.status.value,
-        "status_message": result.message,
-        "steady_time": -1.0 if result.steady_time is None else float(result.steady_time),
-        "averaging_window_start": float(result.averaging_window[0]) if result.averaging_window else -1.0,
-        "averaging_window_end": float(result.averaging_window[1]) if result.averaging_window else -1.0,
-        "snapshot_interval_nominal": float(params.resolved_snapshot_interval),
-        "time_step": float(params.resolved_time_step),
-        "base_height": 0.0,
-        "chute_params": params.to_dict(),
-        "wall_time_s": float(result.wall_time),
-        "steps_per_second": float(result.steps_per_second),
+    out = run_provenance(result)
+    out.update({
         "threads": int(task.threads_per_task),
         "run_name": task.name,
         "initial_state": ("random insertion at rest" if task.bagnold_velocity_scale is None
                           else f"random insertion, {task.bagnold_velocity_scale:g} x mu(I) "
                                "Bagnold velocity"),
         "label": task.name,
-    }
+    })
     out.update(task.extra_provenance)
     return out
 
@@ -269,15 +242,12 @@ def run_task(task: SweepTask) -> SweepOutcome:
     import numba
 
     from .chute import run_chute
-    from .coarse_graining import CoarseGraining
 
     previous = numba.get_num_threads()
     numba.set_num_threads(task.threads_per_task)  # fixes the CG slot layout and the engine
     try:
         params = dataclasses.replace(task.params, n_threads=task.threads_per_task)
-        z_min, z_max = coarse_graining_range(params, task.dz)
-        cg = CoarseGraining(box=params.box, z_min=z_min, z_max=z_max, dz=task.dz,
-                            widths=tuple(task.widths), theta=params.theta)
+        cg = make_coarse_graining(params, widths=task.widths, dz=task.dz)
         os.makedirs(task.directory, exist_ok=True)
         initial = (None if task.bagnold_velocity_scale is None else
                    bagnold_initial_configuration(params, scale=task.bagnold_velocity_scale))
@@ -286,10 +256,8 @@ def run_task(task: SweepTask) -> SweepOutcome:
                            progress=task.progress, initial=initial)
     finally:
         numba.set_num_threads(previous)
-    path = None
-    if result.is_steady and cg.n_snapshots > 0:
-        cg.profiles(provenance=_provenance(task, result)).write(task.profiles_path)
-        path = str(task.profiles_path)
+    written = write_run_profiles(cg, result, task.profiles_path, _provenance(task, result))
+    path = None if written is None else str(written)
     summary = task.work_directory / "outcome.json"
     outcome = _outcome(task, result, path)
     tmp = summary.with_suffix(".json.tmp")

@@ -24,6 +24,9 @@ Run without ``lmp`` it measures ours only and says LAMMPS is missing.
 
     python benchmarks/dem_vs_lammps.py                       # N = 600, 2000, 6000 (+ 8000 ours)
     python benchmarks/dem_vs_lammps.py --cases 2000 --develop 20 --repeats 3
+    python benchmarks/dem_vs_lammps.py --breakdown                 # cost of the parts of a step
+
+Developed configurations are cached in $DEM_BENCH_CACHE (default: <tmp>/granular-chute-dem-bench).
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ CASES = {  # N -> box
     6000: (20.0, 10.0),
     8000: (20.0, 10.0),
 }
-CACHE = Path(__file__).resolve().parent / ".cache"
+# Developed configurations are cached here (outside the repository) between runs.
+CACHE = Path(os.environ.get("DEM_BENCH_CACHE", Path(tempfile.gettempdir()) / "granular-chute-dem-bench"))
 
 
 def developed_configuration(n: int, develop_time: float, n_threads: int) -> dict:
@@ -93,11 +97,13 @@ def developed_configuration(n: int, develop_time: float, n_threads: int) -> dict
     return state
 
 
-def contacts_per_particle(state: dict) -> float:
+def contacts_per_particle(state: dict) -> tuple[float, float]:
+    """(contacts per flowing particle M/N, coordination number Z = (2 M_ff + M_fb)/N)."""
     system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
                        ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]), n_threads=1)
     ff, fb = system.contact_count()
-    return (ff + fb) / len(state["flow_positions"])
+    n = len(state["flow_positions"])
+    return (ff + fb) / n, (2 * ff + fb) / n
 
 
 def time_ours(state: dict, steps: int, n_threads: int, repeats: int) -> list[float]:
@@ -113,6 +119,99 @@ def time_ours(state: dict, steps: int, n_threads: int, repeats: int) -> list[flo
         system.run(steps)
         times.append(time.perf_counter() - t0)
     return times[1:]
+
+
+def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, float]:
+    """Single-thread cost of the step's parts on the developed state (best of ``repeats``).
+
+    Returns ns per list entry for the selection pass, ns per contact for the contact pass
+    (gather, SIMD law, scatter), ns per particle for the force reduction + kicks + drift,
+    and ms per neighbour-list rebuild.
+    """
+    from numba import njit
+
+    from dem_reference import system as engine
+    from dem_reference.contact import N_SCRATCH_ROWS
+
+    gravity = ChuteParams(theta_deg=THETA_DEG).gravity
+    system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]), gravity,
+                       time_step=float(state["time_step"]), velocities=state["flow_velocities"],
+                       angular_velocities=state["flow_angular_velocities"], n_threads=1)
+    system.run(2)
+    ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl = system._pair_arrays()
+    x, v, w, base = system._x, system._v, system._w, system._base
+    n = len(x)
+    law = system._law()
+    sel, selb = np.empty(len(ffj), np.int64), np.empty(len(fbj), np.int64)
+    scratch = np.empty((N_SCRATCH_ROWS, engine.BLOCK))
+    fbuf, tbuf = np.zeros((1, n, 3)), np.zeros((1, n, 3))
+
+    @njit
+    def select_only(k, x, base, ffi, ffj, ffs, fbi, fbj, fbs, sel, selb, d2):
+        count = 0
+        for _ in range(k):
+            count += engine._select(0, ffj.shape[0], x, x, ffi, ffj, ffs, sel, d2)
+            count += engine._select(0, fbj.shape[0], x, base, fbi, fbj, fbs, selb, d2)
+        return count
+
+    @njit
+    def forces(k, x, v, w, base, ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl, sel, selb, scratch, fbuf, tbuf,
+               stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
+        for q in range(k):
+            engine._chunk_forces(0, 1, x, v, w, base, ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl, sel, selb,
+                                 scratch, fbuf[0], tbuf[0], stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt)
+
+    @njit
+    def finish(k, x, v, w, f, tq, ref, fbuf, tbuf):
+        for _ in range(k):
+            engine._finish(0, x.shape[0], x, v, w, f, tq, ref, fbuf, tbuf, 0.0, 0.0, -1.0, 1.0, 1e-5, 1e-4, 0.0, True)
+
+    def best(fn, *args):
+        fn(1, *args)
+        times = []
+        for _ in range(repeats):
+            t0 = time.process_time()
+            out = fn(calls, *args)
+            times.append(time.process_time() - t0)
+        return min(times) / calls, out
+
+    d2 = system.params.diameter ** 2
+    t_select, count = best(select_only, x, base, ffi, ffj, ffs, fbi, fbj, fbs, sel, selb, d2)
+    t_forces, _ = best(forces, x, v, w, base, ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl, sel, selb, scratch,
+                       fbuf, tbuf, system.step_count + 1, *law)
+    xx, vv, ww = x.copy(), v.copy(), w.copy()
+    t_finish, _ = best(finish, xx, vv, ww, np.zeros((n, 3)), np.zeros((n, 3)), xx.copy(), fbuf, tbuf)
+    rebuild_times = []
+    L = system._lists
+    for _ in range(repeats):
+        xx = x.copy()
+        t0 = time.process_time()
+        engine._rebuild(xx, base, xx.copy(), L["ff_off"], L["ff_j"], L["ff_shift"], L["ff_hist"], L["ff_last"],
+                        L["fb_off"], L["fb_j"], L["fb_shift"], L["fb_hist"], L["fb_last"], *system.box, system.cutoff,
+                        system.step_count)
+        rebuild_times.append(time.process_time() - t0)
+    n_entries = len(ffj) + len(fbj)
+    n_contacts = count / calls
+    return {
+        "entries_per_particle": n_entries / n, "contacts_per_particle": n_contacts / n,
+        "select_ns_per_entry": t_select / n_entries * 1e9,
+        "contact_ns_per_contact": (t_forces - t_select) / n_contacts * 1e9,
+        "finish_ns_per_particle": t_finish / n * 1e9, "rebuild_ms": min(rebuild_times) * 1e3,
+    }
+
+
+def step_overhead(n_threads: int, steps: int = 20000) -> float:
+    """Wall time per step [µs] of a single free particle: the fixed cost of the step loop
+    (with 2 threads: the parallel-region start-ups)."""
+    system = DEMSystem(np.array([[1.0, 1.0, 5.0]]), np.zeros((0, 3)), (3.0, 3.0), (0.0, 0.0, 0.0),
+                       n_threads=n_threads)
+    system.run(10)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        system.run(steps)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / steps * 1e6
 
 
 LAMMPS_INPUT = """\
@@ -176,31 +275,51 @@ def time_lammps(state: dict, steps: int, ranks: int, repeats: int, workdir: Path
     return times
 
 
+def _load() -> str:
+    """Time and load average (other jobs share the cores and distort 2-thread/2-rank timings)."""
+    one, five, fifteen = os.getloadavg()
+    return f"{time.strftime('%H:%M:%S')} load average: {one:.2f}, {five:.2f}, {fifteen:.2f} ({os.cpu_count()} cores)"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, nargs="+", default=[600, 2000, 6000, 8000], choices=sorted(CASES))
     parser.add_argument("--develop", type=float, default=40.0, help="flow development time before timing")
-    parser.add_argument("--particle-steps", type=float, default=3e7,
+    parser.add_argument("--particle-steps", type=float, default=2e7,
                         help="steps per timed run = this / N (same for every code)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-lammps-above", type=int, default=6000, help="skip LAMMPS for larger N")
     parser.add_argument("--develop-only", action="store_true", help="only build and cache the developed flows")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="only time the parts of a step (single thread, CPU time, best of 9)")
     args = parser.parse_args(argv)
+    if args.develop_only:
+        for n in args.cases:
+            developed_configuration(n, args.develop, n_threads=1)
+        return 0
+    if args.breakdown:
+        for threads in (1, 2):
+            print(f"fixed cost of one step (1-particle system, {threads} thread(s), median of 5): "
+                  f"{step_overhead(threads):.2f} µs")
+        print(f"{'N':>5} {'entries/N':>9} {'M/N':>5} | select [ns/entry] contact [ns/contact] "
+              f"finish [ns/particle] rebuild [ms]")
+        for n in args.cases:
+            b = breakdown(developed_configuration(n, args.develop, n_threads=1))
+            print(f"{n:>5} {b['entries_per_particle']:9.2f} {b['contacts_per_particle']:5.2f} | "
+                  f"{b['select_ns_per_entry']:17.2f} {b['contact_ns_per_contact']:20.1f} "
+                  f"{b['finish_ns_per_particle']:20.1f} {b['rebuild_ms']:12.2f}", flush=True)
+        return 0
     lmp = shutil.which("lmp")
     if lmp is None:
         print("LAMMPS (lmp) is missing: measuring our DEM only.")
     elif shutil.which("mpirun") is None:
         print("mpirun is missing: LAMMPS on 1 rank only.")
-    print(f"uptime: {os.popen('uptime').read().strip()}")
-    print(f"{'N':>5} {'box':>7} {'c/p':>5} {'steps':>6} | {'ours 1T':>8} {'ours 2T':>8} | {'lmp 1R':>8} {'lmp 2R':>8} "
+    print(_load())
+    print(f"{'N':>5} {'box':>7} {'M/N':>5} {'Z':>5} {'steps':>6} | {'ours 1T':>8} {'ours 2T':>8} | {'lmp 1R':>8} {'lmp 2R':>8} "
           f"| 1T/1R  2T/1R  2T/2R   [M particle-steps/s, median of {args.repeats}]")
-    if args.develop_only:
-        for n in args.cases:
-            developed_configuration(n, args.develop, n_threads=1)
-        return 0
     for n in args.cases:
         state = developed_configuration(n, args.develop, n_threads=1)
-        cpp = contacts_per_particle(state)
+        cpp, coordination = contacts_per_particle(state)
         steps = max(200, int(args.particle_steps / n))
         rate = {}
         for threads in (1, 2):
@@ -212,10 +331,10 @@ def main(argv=None) -> int:
                     t = time_lammps(state, steps, ranks, args.repeats, Path(tmp))
             rate[f"lmp{ranks}"] = math.nan if t is None else n * steps / statistics.median(t) / 1e6
         box = CASES[n]
-        print(f"{n:>5} {box[0]:g}x{box[1]:g}".ljust(13) + f" {cpp:5.2f} {steps:>6} | {rate['ours1']:8.2f} "
+        print(f"{n:>5} {box[0]:g}x{box[1]:g}".ljust(13) + f" {cpp:5.2f} {coordination:5.2f} {steps:>6} | {rate['ours1']:8.2f} "
               f"{rate['ours2']:8.2f} | {rate['lmp1']:8.2f} {rate['lmp2']:8.2f} | {rate['ours1'] / rate['lmp1']:5.2f} "
               f"{rate['ours2'] / rate['lmp1']:5.2f} {rate['ours2'] / rate['lmp2']:5.2f}", flush=True)
-    print(f"uptime: {os.popen('uptime').read().strip()}")
+    print(_load())
     return 0
 
 

@@ -117,7 +117,10 @@ def _cell_grid(x, base, lx, ly, cutoff):
 
 @njit(cache=True)
 def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift):
-    """Count (fill_mode False) or fill (True) the two half lists."""
+    """Count (fill_mode False) or fill (True) the two half lists; returns the true counts.
+
+    In fill mode entries beyond the capacity of ``ff_j``/``fb_j`` are counted, not stored.
+    """
     n = x.shape[0]
     ncx, ncy, ncz, cell_of, start, items = _cell_grid(x, base, lx, ly, cutoff)
     rc2 = cutoff * cutoff
@@ -163,7 +166,7 @@ def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb
                             ddy = x[i, 1] - x[k, 1] + sy
                             ddz = x[i, 2] - x[k, 2]
                             if ddx * ddx + ddy * ddy + ddz * ddz < rc2:
-                                if fill_mode:
+                                if fill_mode and nff < ff_j.shape[0]:
                                     ff_j[nff] = k
                                     ff_shift[nff, 0] = sx
                                     ff_shift[nff, 1] = sy
@@ -174,7 +177,7 @@ def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb
                             ddy = x[i, 1] - base[b, 1] + sy
                             ddz = x[i, 2] - base[b, 2]
                             if ddx * ddx + ddy * ddy + ddz * ddz < rc2:
-                                if fill_mode:
+                                if fill_mode and nfb < fb_j.shape[0]:
                                     fb_j[nfb] = b
                                     fb_shift[nfb, 0] = sx
                                     fb_shift[nfb, 1] = sy
@@ -232,16 +235,28 @@ def build_neighbour_list(x, base, lx, ly, cutoff):
         CSR rows per flowing particle; rows sorted by partner index then shift.
     """
     n = x.shape[0]
+    nb = base.shape[0]
     ff_off = np.zeros(n + 1, dtype=np.int64)
     fb_off = np.zeros(n + 1, dtype=np.int64)
-    empty_i = np.empty(0, dtype=np.int64)
-    empty_s = np.empty((0, 2), dtype=np.float64)
-    nff, nfb = _scan(x, base, lx, ly, cutoff, False, ff_off, empty_i, empty_s, fb_off, empty_i, empty_s)
-    ff_j = np.empty(nff, dtype=np.int64)
-    ff_shift = np.empty((nff, 2), dtype=np.float64)
-    fb_j = np.empty(nfb, dtype=np.int64)
-    fb_shift = np.empty((nfb, 2), dtype=np.float64)
-    _scan(x, base, lx, ly, cutoff, True, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift)
+    # One pass into generous capacities (a dense packing has ~4 half-list partners per
+    # particle at cutoff 1.2 d); a second, exact pass only if they overflow.
+    cap_ff = 8 * n + 64
+    cap_fb = 8 * min(n, 4 * nb + 16) + 64
+    ff_j = np.empty(cap_ff, dtype=np.int64)
+    ff_shift = np.empty((cap_ff, 2), dtype=np.float64)
+    fb_j = np.empty(cap_fb, dtype=np.int64)
+    fb_shift = np.empty((cap_fb, 2), dtype=np.float64)
+    nff, nfb = _scan(x, base, lx, ly, cutoff, True, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift)
+    if nff > cap_ff or nfb > cap_fb:
+        ff_j = np.empty(nff, dtype=np.int64)
+        ff_shift = np.empty((nff, 2), dtype=np.float64)
+        fb_j = np.empty(nfb, dtype=np.int64)
+        fb_shift = np.empty((nfb, 2), dtype=np.float64)
+        _scan(x, base, lx, ly, cutoff, True, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift)
+    ff_j = ff_j[:nff].copy()
+    ff_shift = ff_shift[:nff].copy()
+    fb_j = fb_j[:nfb].copy()
+    fb_shift = fb_shift[:nfb].copy()
     _sort_rows(ff_off, ff_j, ff_shift)
     _sort_rows(fb_off, fb_j, fb_shift)
     return ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift

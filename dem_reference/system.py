@@ -1,14 +1,24 @@
 """`DEMSystem`: flowing spheres on fixed base particles, periodic in x, y, open in z.
 
 The whole step loop (integration, neighbour-list rebuilds, forces, blow-up guard) runs
-inside one numba function per :meth:`DEMSystem.run` call. Forces are computed from two
-half neighbour lists (flow–flow, flow–base; see :mod:`dem_reference.partition`) in two
-passes per thread: a branch-free pass that selects the touching pairs of the thread's rows,
-then a pass over those contacts only (:func:`dem_reference.contact.contact_force`). Each
-thread owns a fixed range of rows (balanced by pair count at every rebuild) and its own
-force/torque buffer; the buffers are summed in thread order afterwards, so results are
+inside one numba function per :meth:`DEMSystem.run` call. Forces come from two half
+neighbour lists (flow–flow, flow–base; :mod:`dem_reference.partition`) in two passes per
+work chunk: a branch-free pass over the chunk's list entries that selects the touching
+pairs, then a pass over those contacts only, in blocks of 128: gather the pair data, run the
+SIMD-vectorised contact law (:func:`dem_reference.contact.contact_block`), scatter forces,
+torques and histories. Chunk ``c`` of ``n_threads`` owns a fixed 1/n_threads of each list
+and its own force/torque buffer; the buffers are summed in chunk order, so results are
 bit-for-bit deterministic for a given thread count (they differ in the last bits between
-thread counts). With one thread a non-parallel build of the same driver is used.
+thread counts). With one thread a non-parallel build of the same driver is used, so no
+parallel region is entered. With several threads there are two parallel regions per step
+(forces; then force reduction + second half kick + next first half kick + drift), the second
+only for N >= 1500.
+
+Tangential histories are keyed to the list entries and carry the step of the last force
+evaluation in which the pair touched; a history is alive only if that step is the previous
+one, so an opened contact is dropped without visiting non-touching pairs every step. At a
+list rebuild (a particle moved more than skin/2) positions are wrapped into the box and
+live histories are carried over to the new entries (:func:`~dem_reference.partition.transfer_history`).
 """
 
 from __future__ import annotations
@@ -34,6 +44,11 @@ __all__ = ["DEMSystem", "SimulationBlowUpError"]
 
 # Overlap (in diameters) above which a run is stopped as blown up.
 DEFAULT_OVERLAP_LIMIT = 0.1
+# With n_threads=None, systems smaller than this run on one thread.
+AUTO_PARALLEL_MIN_PARTICLES = 1500
+# With several threads, the O(N) reduce/kick/drift loop runs in its own parallel region only
+# from this size on (a numba parallel region costs ~5 µs here, the loop ~7 ns per particle).
+PARALLEL_FINISH_MIN_PARTICLES = 1500
 
 
 class SimulationBlowUpError(RuntimeError):
@@ -290,10 +305,16 @@ def _driver(
             )
         # Stop after this step if an overlap is too large (the forces are then stored).
         more = step + 1 < n_steps and min_rsq.min() >= min_rsq_allowed
-        for c in prange(n_chunks):
-            dmax[c], ok[c] = _finish(
-                pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
-            )
+        if n >= PARALLEL_FINISH_MIN_PARTICLES:
+            for c in prange(n_chunks):
+                dmax[c], ok[c] = _finish(
+                    pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+                )
+        else:  # a parallel region costs more than this O(N) loop for small N
+            for c in range(n_chunks):
+                dmax[c], ok[c] = _finish(
+                    pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+                )
         steps_done = step + 1
         if min_rsq.min() < min_rsq_allowed:
             status = 1
@@ -492,8 +513,9 @@ class DEMSystem:
     skin : float
         Verlet skin; the list is rebuilt when a particle has moved more than skin/2.
     n_threads : int, optional
-        Threads (and fixed work chunks); default ``numba.get_num_threads()``. Results are
-        deterministic for a given value.
+        Threads (and fixed work chunks). Default: 1 below 1500 flowing particles, else
+        ``numba.get_num_threads()``. Results are bit-for-bit deterministic for a given value
+        (and differ in the last bits between values).
     overlap_limit : float
         Stop with :class:`SimulationBlowUpError` when an overlap exceeds this many diameters.
 
@@ -531,7 +553,9 @@ class DEMSystem:
             raise ValueError(f"overlap_limit must be in (0, 1) diameters, got {overlap_limit!r}")
         self.overlap_limit = float(overlap_limit)
         if n_threads is None:
-            n_threads = numba.get_num_threads()
+            # Below ~1500 particles a step takes tens of microseconds and the start-up of
+            # two parallel regions per step eats the gain of a second thread.
+            n_threads = 1 if n < AUTO_PARALLEL_MIN_PARTICLES else numba.get_num_threads()
         if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or not (
             1 <= n_threads <= numba.config.NUMBA_NUM_THREADS
         ):
@@ -700,7 +724,13 @@ class DEMSystem:
         return int(cb.size - nb), nb
 
     def snapshot(self) -> Snapshot:
-        """Copy of the current state with the contact list (forces evaluated at this state)."""
+        """Copy of the current state with the contact list.
+
+        Contact forces are evaluated at this state: positions x(t), velocities v(t), ω(t)
+        and the tangential histories of the last step, without advancing them. They equal
+        the forces of the last step except for the dashpot terms, which the dynamics
+        evaluated with the half-step velocities (velocity Verlet, as LAMMPS).
+        """
         ci, cj, cb, force, branch, point, _, _ = self._contact_table()
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
         return Snapshot(

@@ -145,3 +145,32 @@ def test_run_and_set_state_reject_invalid_input():
     state["positions"] = np.zeros((2, 3))
     with pytest.raises(ValueError, match="shape"):
         s.set_state(state)
+
+
+def test_default_thread_count_is_one_for_small_systems():
+    s = DEMSystem(np.array([[1.0, 1.0, 1.0]]), np.zeros((0, 3)), (4.0, 4.0), (0, 0, -1))
+    assert s.n_threads == 1
+
+
+@pytest.mark.parametrize("n_threads", THREADS)
+def test_split_run_equals_unbroken_run_large(n_threads):
+    """N >= 1500 also exercises the parallel reduction/integration region."""
+    rng = np.random.default_rng(7)
+    box = (10.5, 10.5)
+    gx, gy, gz = np.meshgrid(np.arange(10) * 1.05, np.arange(10) * 1.05, 1.0 + np.arange(16) * 1.05, indexing="ij")
+    x = np.column_stack([gx.ravel(), gy.ravel(), gz.ravel()])
+    bx, by = np.meshgrid(np.arange(10) * 1.05, np.arange(10) * 1.05)
+    xb = np.column_stack([bx.ravel(), by.ravel(), np.zeros(bx.size)])
+    kw = dict(velocities=rng.normal(size=x.shape) * 2.0, n_threads=n_threads)
+    gravity = (0.4, 0.0, -0.9)
+    whole = DEMSystem(x, xb, box, gravity, **kw)
+    whole.run(500)
+    first = DEMSystem(x, xb, box, gravity, **kw)
+    first.run(300)
+    second = DEMSystem(x, xb, box, gravity, n_threads=n_threads)
+    second.set_state(first.get_state())
+    second.run(200)
+    assert whole.n_rebuilds >= 2 and sum(whole.contact_count()) > 100
+    a, b = whole.get_state(), second.get_state()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k

@@ -32,6 +32,7 @@ def _as_sets(nl: NeighbourList, box):
         ((3.0, 2.5), 12, 6, 1),  # 2 cells per direction
         ((1.5, 4.0), 6, 4, 2),  # 1 cell in x, l < 2 cutoff: a pair may touch through two images
         ((1.3, 1.3), 3, 2, 3),  # smallest boxes, both directions a single cell
+        ((2.5, 2.5), 60, 10, 5),  # very dense: more partners than the first-pass capacity
     ],
 )
 def test_neighbour_list_equals_naive(box, n, nb, seed):

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
+
+from rheology.atomic import atomic_write_text
 
 __all__ = [
     "register",
@@ -173,18 +173,7 @@ def _write_summary(path: Path, result, profiles_path=None) -> None:
         "final_mean_velocity_x": float(result.mean_velocity_x[-1]),
         "params": result.params.to_dict(),
     }
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(summary, handle, indent=2)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, json.dumps(summary, indent=2))
 
 
 def run_dem(args: argparse.Namespace, accumulators=()):

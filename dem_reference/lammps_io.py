@@ -31,13 +31,13 @@ sections are skipped (sphere masses come from the density); any other section is
 from __future__ import annotations
 
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from rheology.atomic import atomic_write_text
 
 from .space import validate_box, wrap
 
@@ -188,25 +188,7 @@ def write_data(
     velocities = np.vstack((np.hstack((v, w)), np.zeros((nb, 6))))
     for k, row in enumerate(velocities.tolist()):
         lines.append(f"{k + 1} " + " ".join(repr(c) for c in row))
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write("\n".join(lines) + "\n")
-        os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def _strip(line: str) -> str:

@@ -38,12 +38,14 @@ _HEIGHT_ESTIMATE_VOLUME_FRACTION = 0.5
 _GRID_HEADROOM = 6.0
 
 
-def coarse_graining_range(params, dz: float = 0.05) -> tuple[float, float]:
-    """(z_min, z_max) of the coarse-graining grid of a run: from below the base surface
-    (z = 0; base centres lie in [−t, 0]) to well above the estimated flow surface."""
+def coarse_graining_range(params, dz: float = 0.05, max_width: float = 1.0) -> tuple[float, float]:
+    """(z_min, z_max) of the coarse-graining grid of a run: from below the reach of the widest
+    kernel (range 2w) around the lowest flow particles and base contact points (z ≥ −d/2)
+    to well above the estimated flow surface, so that the mass sum rule holds on the grid."""
     lx, ly = params.box
     height = params.n_flow * (math.pi / 6.0) / (lx * ly * _HEIGHT_ESTIMATE_VOLUME_FRACTION)
-    z_min = -1.0
+    # Contact points with the base lie at z >= -d/2; a kernel of range 2w reaches 2w below.
+    z_min = -dz * math.ceil((0.5 * params.contact.diameter + 2.0 * max_width) / dz)
     steps = math.ceil((height + _GRID_HEADROOM - z_min) / dz)
     return z_min, z_min + steps * dz
 
@@ -75,7 +77,11 @@ def make_coarse_graining(params, *, widths=(0.05, 1.0), dz: float = 0.05, n_thre
 
     if isinstance(dz, bool) or not isinstance(dz, (int, float)) or not (math.isfinite(dz) and dz > 0):
         raise ValueError(f"dz must be a positive finite number, got {dz!r}")
-    z_min, z_max = coarse_graining_range(params, dz)
+    try:
+        max_width = max(float(width) for width in widths)
+    except (TypeError, ValueError):
+        max_width = 1.0  # invalid widths are reported by CoarseGrainingParams below
+    z_min, z_max = coarse_graining_range(params, dz, max_width)
     return CoarseGraining(box=params.box, z_min=z_min, z_max=z_max, dz=dz, widths=tuple(widths),
                           mass=params.contact.mass, diameter=params.contact.diameter,
                           theta=params.theta, n_threads=n_threads)

@@ -20,12 +20,13 @@ from .base import (
     CoefficientsMixin,
     as_friction,
     as_inertial_number,
-    check_angle_deg,
+    as_normal_stress,
+    check_coefficients_type,
     check_finite,
+    check_friction_law,
     check_positive,
 )
-from .errors import NoSteadyFlowError
-from .mu_i import no_steady_flow_message
+from .mu_i import require_steady_flow, saturating_friction, saturating_friction_derivative
 from .tensors import reconstruct
 
 __all__ = ["AnisotropicCoefficients", "AnisotropicRheology"]
@@ -75,14 +76,12 @@ class AnisotropicCoefficients(CoefficientsMixin):
         check_finite(owner, "delta_phi0_deg", self.delta_phi0_deg)
         check_finite(owner, "beta_12", self.beta_12)
         check_finite(owner, "Lambda12_0", self.Lambda12_0)
-        check_angle_deg(owner, "theta1_star_deg", self.theta1_star_deg)
-        check_angle_deg(owner, "theta2_star_deg", self.theta2_star_deg)
-        check_positive(owner, "I0_star", self.I0_star)
-        if not self.theta1_star_deg < self.theta2_star_deg:
-            raise ValueError(
-                f"{owner}: need theta1_star_deg < theta2_star_deg, got "
-                f"{self.theta1_star_deg!r} >= {self.theta2_star_deg!r}"
-            )
+        check_friction_law(
+            owner,
+            "theta1_star_deg", self.theta1_star_deg,
+            "theta2_star_deg", self.theta2_star_deg,
+            "I0_star", self.I0_star,
+        )
         if not abs(self.delta_phi0_deg) < 45.0:
             raise ValueError(f"{owner}: delta_phi0_deg must lie in (-45, 45), got {self.delta_phi0_deg!r}")
         if not -2.0 < self.Lambda12_0 < 1.0:
@@ -125,11 +124,7 @@ class AnisotropicRheology:
     name: ClassVar[str] = "anisotropic"
 
     def __post_init__(self):
-        if not isinstance(self.coefficients, AnisotropicCoefficients):
-            raise ValueError(
-                "AnisotropicRheology: coefficients must be AnisotropicCoefficients, got "
-                f"{type(self.coefficients).__name__}"
-            )
+        check_coefficients_type("AnisotropicRheology", self.coefficients, AnisotropicCoefficients)
         _ = self._branch  # fail early if the coefficients admit no steady flow
 
     # --- the objective descriptors, Eq 40 ------------------------------------------------
@@ -144,7 +139,7 @@ class AnisotropicRheology:
 
     def _sD(self, I):
         c = self.coefficients
-        return c.mu1_star + (c.mu2_star - c.mu1_star) * I / (c.I0_star + I)
+        return saturating_friction(I, c.mu1_star, c.mu2_star, c.I0_star)
 
     def lag_angle(self, I):
         """Δφ(I) = Δφ0 − β_φ I in radians (Eq 40b), shape of ``I``."""
@@ -160,10 +155,7 @@ class AnisotropicRheology:
 
     def pressure(self, sigma_zz):
         """p = σ_zz/β_p (Eq 40a), shape of ``sigma_zz``."""
-        sigma_zz = np.asarray(sigma_zz, dtype=float)
-        if not np.isfinite(sigma_zz).all():
-            raise ValueError("sigma_zz must be finite (got NaN or inf)")
-        return sigma_zz / self.coefficients.beta_p
+        return as_normal_stress(sigma_zz) / self.coefficients.beta_p
 
     def eigenvalues(self, I, p):
         """Deviatoric eigenvalues (λ1, λ2, λ3) of Eq 42a.
@@ -220,7 +212,7 @@ class AnisotropicRheology:
     def _friction_derivative(self, I):
         c = self.coefficients
         s = self._sD(I)
-        ds = (c.mu2_star - c.mu1_star) * c.I0_star / (c.I0_star + I) ** 2
+        ds = saturating_friction_derivative(I, c.mu1_star, c.mu2_star, c.I0_star)
         ratio = self._ratio(I)
         dratio = -c.beta_12
         two_lag = 2 * self._lag(I)
@@ -367,10 +359,7 @@ class AnisotropicRheology:
         """
         mu = as_friction(mu)
         mu_arrest, mu_max = self.friction_bounds
-        if (mu >= mu_max).any():
-            raise NoSteadyFlowError(
-                no_steady_flow_message("anisotropic", mu_arrest, mu_max, float(mu.max()))
-            )
+        require_steady_flow("anisotropic", mu, mu_arrest, mu_max)
         flowing = mu > mu_arrest
         result = np.zeros(mu.shape)
         if not flowing.any():

@@ -20,7 +20,10 @@ __all__ = [
     "CoefficientsMixin",
     "as_inertial_number",
     "as_friction",
+    "as_normal_stress",
+    "check_coefficients_type",
     "check_angle_deg",
+    "check_friction_law",
     "check_positive",
     "check_finite",
 ]
@@ -179,6 +182,30 @@ def check_angle_deg(owner: str, name: str, value: float) -> None:
         raise ValueError(f"{owner}: {name} must lie in (0, 90) degrees, got {value!r}")
 
 
+def check_friction_law(
+    owner: str,
+    arrest_name: str,
+    arrest_deg: float,
+    limit_name: str,
+    limit_deg: float,
+    scale_name: str,
+    scale: float,
+) -> None:
+    """Validate the three coefficients of a μ(I) law μ1 + (μ2 − μ1)/(I0/I + 1) (Eqs 41, 42a).
+
+    ``arrest_deg`` = θ1 and ``limit_deg`` = θ2 must lie in (0, 90) degrees with θ1 < θ2, and
+    the inertial-number scale I0 must be > 0. Shared by the isotropic law (θ1, θ2, I0) and the
+    anisotropic one's deviatoric friction (θ1*, θ2*, I0*).
+    """
+    check_angle_deg(owner, arrest_name, arrest_deg)
+    check_angle_deg(owner, limit_name, limit_deg)
+    check_positive(owner, scale_name, scale)
+    if not arrest_deg < limit_deg:
+        raise ValueError(
+            f"{owner}: need {arrest_name} < {limit_name}, got {arrest_deg!r} >= {limit_deg!r}"
+        )
+
+
 def as_inertial_number(I) -> np.ndarray:
     """Validate inertial numbers: float array, finite, non-negative (shape preserved)."""
     array = np.asarray(I, dtype=float)
@@ -197,3 +224,19 @@ def as_friction(mu) -> np.ndarray:
     if np.isnan(array).any():
         raise ValueError("friction mu contains NaN")
     return array
+
+
+def as_normal_stress(sigma_zz) -> np.ndarray:
+    """Validate normal stresses σ_zz [Pa]: finite float array (shape preserved)."""
+    array = np.asarray(sigma_zz, dtype=float)
+    if not np.isfinite(array).all():
+        raise ValueError("sigma_zz must be finite (got NaN or inf)")
+    return array
+
+
+def check_coefficients_type(owner: str, coefficients: Any, expected: type) -> None:
+    """Raise ``ValueError`` unless a rheology's ``coefficients`` is an ``expected`` instance."""
+    if not isinstance(coefficients, expected):
+        raise ValueError(
+            f"{owner}: coefficients must be {expected.__name__}, got {type(coefficients).__name__}"
+        )

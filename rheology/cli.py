@@ -168,6 +168,7 @@ def run_calibrate(args) -> int:
     """Handler of ``chute calibrate``."""
     import os
 
+    from .atomic import atomic_write_text
     from .calibration import BulkSelection, calibrate
 
     selection = BulkSelection(base_margin=args.base_margin, surface_margin=args.surface_margin,
@@ -177,8 +178,7 @@ def run_calibrate(args) -> int:
     print(result.format_table())
     os.makedirs(args.output, exist_ok=True)
     path = os.path.join(args.output, "calibration.json")
-    with open(path, "w") as handle:
-        handle.write(result.to_json())
+    atomic_write_text(path, result.to_json())
     written = [path]
     if not args.no_figures:
         from .calibration_plots import write_calibration_figures

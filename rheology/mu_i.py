@@ -8,10 +8,23 @@ from typing import ClassVar
 
 import numpy as np
 
-from .base import CoefficientsMixin, as_friction, as_inertial_number, check_angle_deg, check_positive
+from .base import (
+    CoefficientsMixin,
+    as_friction,
+    as_inertial_number,
+    as_normal_stress,
+    check_coefficients_type,
+    check_friction_law,
+)
 from .errors import NoSteadyFlowError
 
-__all__ = ["MuICoefficients", "MuIRheology"]
+__all__ = [
+    "MuICoefficients",
+    "MuIRheology",
+    "require_steady_flow",
+    "saturating_friction",
+    "saturating_friction_derivative",
+]
 
 
 @dataclass(frozen=True)
@@ -36,13 +49,9 @@ class MuICoefficients(CoefficientsMixin):
 
     def __post_init__(self):
         owner = type(self).__name__
-        check_angle_deg(owner, "theta1_deg", self.theta1_deg)
-        check_angle_deg(owner, "theta2_deg", self.theta2_deg)
-        check_positive(owner, "I0", self.I0)
-        if not self.theta1_deg < self.theta2_deg:
-            raise ValueError(
-                f"{owner}: need theta1_deg < theta2_deg, got {self.theta1_deg!r} >= {self.theta2_deg!r}"
-            )
+        check_friction_law(
+            owner, "theta1_deg", self.theta1_deg, "theta2_deg", self.theta2_deg, "I0", self.I0
+        )
 
     @property
     def mu1(self) -> float:
@@ -66,6 +75,25 @@ def no_steady_flow_message(model: str, mu_arrest: float, mu_max: float, worst: f
     )
 
 
+def saturating_friction(I: np.ndarray, mu1: float, mu2: float, I0: float) -> np.ndarray:
+    """μ1 + (μ2 − μ1) I/(I0 + I): Eq 41, and s_D*(I) of Eq 40d with the starred coefficients.
+
+    ``I`` is a validated float array of inertial numbers, shape (...); same shape returned.
+    """
+    return mu1 + (mu2 - mu1) * I / (I0 + I)
+
+
+def saturating_friction_derivative(I: np.ndarray, mu1: float, mu2: float, I0: float) -> np.ndarray:
+    """d/dI of :func:`saturating_friction`: (μ2 − μ1) I0/(I0 + I)², shape of ``I``."""
+    return (mu2 - mu1) * I0 / (I0 + I) ** 2
+
+
+def require_steady_flow(model: str, mu: np.ndarray, mu_arrest: float, mu_max: float) -> None:
+    """Raise :class:`NoSteadyFlowError` if any friction ``mu`` is >= ``mu_max``."""
+    if (mu >= mu_max).any():
+        raise NoSteadyFlowError(no_steady_flow_message(model, mu_arrest, mu_max, float(mu.max())))
+
+
 @dataclass(frozen=True)
 class MuIRheology:
     """Isotropic, collinear μ(I) rheology (Jop et al.; paper Eq 41).
@@ -83,10 +111,7 @@ class MuIRheology:
     name: ClassVar[str] = "mu-i"
 
     def __post_init__(self):
-        if not isinstance(self.coefficients, MuICoefficients):
-            raise ValueError(
-                f"MuIRheology: coefficients must be MuICoefficients, got {type(self.coefficients).__name__}"
-            )
+        check_coefficients_type("MuIRheology", self.coefficients, MuICoefficients)
 
     @property
     def friction_bounds(self) -> tuple[float, float]:
@@ -110,15 +135,13 @@ class MuIRheology:
         -------
         ndarray, shape (...)
         """
-        I = as_inertial_number(I)
         c = self.coefficients
-        return c.mu1 + (c.mu2 - c.mu1) * I / (c.I0 + I)
+        return saturating_friction(as_inertial_number(I), c.mu1, c.mu2, c.I0)
 
     def friction_derivative(self, I):
         """dμ/dI = (μ2 − μ1) I0/(I0 + I)², shape of ``I``."""
-        I = as_inertial_number(I)
         c = self.coefficients
-        return (c.mu2 - c.mu1) * c.I0 / (c.I0 + I) ** 2
+        return saturating_friction_derivative(as_inertial_number(I), c.mu1, c.mu2, c.I0)
 
     def inertial_number(self, mu):
         """Closed-form inverse of Eq 41: I = I0 (μ − μ1)/(μ2 − μ).
@@ -142,18 +165,14 @@ class MuIRheology:
         """
         mu = as_friction(mu)
         mu_arrest, mu_max = self.friction_bounds
-        if (mu >= mu_max).any():
-            raise NoSteadyFlowError(no_steady_flow_message("mu(I)", mu_arrest, mu_max, float(mu.max())))
+        require_steady_flow("mu(I)", mu, mu_arrest, mu_max)
         flowing = mu > mu_arrest
         safe = np.where(flowing, mu, mu_arrest)
         return np.where(flowing, self.coefficients.I0 * (safe - mu_arrest) / (mu_max - safe), 0.0)
 
     def pressure(self, sigma_zz):
         """p = σ_zz (isotropic: β_p = 1), shape of ``sigma_zz``."""
-        sigma_zz = np.asarray(sigma_zz, dtype=float)
-        if not np.isfinite(sigma_zz).all():
-            raise ValueError("sigma_zz must be finite (got NaN or inf)")
-        return sigma_zz.copy()
+        return as_normal_stress(sigma_zz).copy()
 
     def stress(self, I, sigma_zz):
         """Cartesian stress σ = σ_zz 1 − μ(I) σ_zz (x z + z x) (Eq 27, p = σ_zz).

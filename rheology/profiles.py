@@ -22,11 +22,12 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from .atomic import atomic_path
 
 __all__ = [
     "FieldSpec",
@@ -376,9 +377,7 @@ class Profiles:
             version = metadata.version("granular-chute")
         except metadata.PackageNotFoundError:  # pragma: no cover - not installed
             version = "unknown"
-        fd, tmp = tempfile.mkstemp(suffix=".h5.tmp", dir=directory)
-        os.close(fd)
-        try:
+        with atomic_path(path, suffix=".h5.tmp") as tmp:
             with h5py.File(tmp, "w") as f:
                 for key, value in self.provenance.items():
                     f.attrs[key] = _encode_attr(value)
@@ -396,11 +395,6 @@ class Profiles:
                         ds.attrs["units"] = s.units_of(field)
                         spec = FIELD_SPECS.get(field)
                         ds.attrs["description"] = spec.description if spec else ""
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
 
     @classmethod
     def read(cls, path: str | os.PathLike) -> "Profiles":

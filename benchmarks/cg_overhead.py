@@ -1,92 +1,105 @@
 """Coarse-graining overhead relative to the DEM, measured side by side in one run.
 
-A chute (default: 20 × 10 box, N = 2000, θ = 24°, paper contact law) is inserted and run for
-``--warmup`` time units so that the particles have landed and flow densely; then, for
-``--snapshots`` snapshots, it alternates ``DEMSystem.run(25)`` (the paper's sampling, t_c/2)
-with ``DEMSystem.snapshot()`` and ``CoarseGraining.accumulate`` for widths (0.05, 1.0), timing
-each part. ``profiles()`` (once per run) is timed too.
+For each N (default 2000 and 6000, 20 × 10 box, θ = 24°, paper contact law) the *developed*
+chute of ``benchmarks/dem_vs_lammps.py`` is used (``developed_configuration``: 40 time units
+of flow after insertion, cached; contacts per particle are printed). From it the script
+alternates, ``--snapshots`` times, ``DEMSystem.run(25)`` (the paper's sampling, t_c/2) with
+``DEMSystem._snapshot_view()`` (what ``run_chute`` hands to ``CoarseGraining``: no copies),
+``CoarseGraining.accumulate`` for widths (0.05, 1.0) and, for reference, the public
+``DEMSystem.snapshot()`` (copies), all single threaded, timing each part; medians over the
+intervals and the ratios to the DEM time of the *same* intervals are printed.
+``profiles()`` (once per run) is timed too.
 
-    python benchmarks/cg_overhead.py                     # defaults
-    python benchmarks/cg_overhead.py --n-flow 6000 --threads 2
+    python benchmarks/cg_overhead.py                         # N = 2000, 6000
+    python benchmarks/cg_overhead.py --cases 2000 --snapshots 400
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import time
 
 import numpy as np
 from tqdm import tqdm
 
-from dem_reference import DEMSystem, insert_flow_particles, make_rough_base
-from dem_reference.coarse_graining import CoarseGraining
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dem_vs_lammps import CASES, THETA_DEG, contacts_per_particle, developed_configuration  # noqa: E402
+
+from dem_reference.chute import ChuteParams  # noqa: E402
+from dem_reference.coarse_graining import CoarseGraining  # noqa: E402
+from dem_reference.system import DEMSystem  # noqa: E402
+
+
+def measure(n: int, develop: float, snapshots: int, steps_per_snapshot: int) -> dict:
+    """Per-interval wall times [s] of run(steps), snapshot() and accumulate(), single thread."""
+    state = developed_configuration(n, develop, n_threads=1)
+    box = tuple(float(v) for v in state["box"])
+    theta = math.radians(THETA_DEG)
+    system = DEMSystem(state["flow_positions"], state["base_positions"], box,
+                       ChuteParams(theta_deg=THETA_DEG).gravity,
+                       time_step=float(state["time_step"]), velocities=state["flow_velocities"],
+                       angular_velocities=state["flow_angular_velocities"], n_threads=1)
+    height = float(system.positions[:, 2].max()) + 3.0
+    cg = CoarseGraining(box=box, z_min=-2.0, z_max=math.ceil(height / 0.05) * 0.05, dz=0.05,
+                        widths=(0.05, 1.0), theta=theta, n_threads=1)
+    system.run(steps_per_snapshot)
+    cg.accumulate(system.snapshot())  # JIT warm-up, not timed
+    cg.profiles()
+    cg.reset()
+    system._snapshot_view()
+    dem, snap, view, acc, contacts = [], [], [], [], []
+    for _ in tqdm(range(snapshots), desc=f"N={n}", unit="snapshot", leave=False):
+        t0 = time.perf_counter()
+        system.run(steps_per_snapshot)
+        t1 = time.perf_counter()
+        snapshot = system._snapshot_view()  # what run_chute hands to CoarseGraining
+        t2 = time.perf_counter()
+        cg.accumulate(snapshot)
+        t3 = time.perf_counter()
+        copy = system.snapshot()  # public API (copies), timed for reference, after the CG
+        t4 = time.perf_counter()
+        dem.append(t1 - t0)
+        view.append(t2 - t1)
+        acc.append(t3 - t2)
+        snap.append(t4 - t3)
+        contacts.append(len(copy.contacts))
+    t0 = time.perf_counter()
+    cg.profiles()
+    return {"dem": np.array(dem), "snapshot": np.array(snap), "view": np.array(view),
+            "accumulate": np.array(acc),
+            "contacts_per_particle": float(np.mean(contacts)) / n,
+            "developed": contacts_per_particle(state), "grid": cg.z.size,
+            "profiles": time.perf_counter() - t0}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-flow", type=int, default=2000)
-    parser.add_argument("--box", type=float, nargs=2, default=(20.0, 10.0))
-    parser.add_argument("--theta-deg", type=float, default=24.0)
-    parser.add_argument("--warmup", type=float, default=6.0, help="time units before timing")
-    parser.add_argument("--snapshots", type=int, default=200)
+    parser.add_argument("--cases", type=int, nargs="+", default=[2000, 6000], choices=sorted(CASES))
+    parser.add_argument("--develop", type=float, default=40.0, help="flow development time")
+    parser.add_argument("--snapshots", type=int, default=300)
     parser.add_argument("--steps-per-snapshot", type=int, default=25)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-
-    rng = np.random.default_rng(args.seed)
-    box = tuple(args.box)
-    theta = math.radians(args.theta_deg)
-    base = make_rough_base(box, rng)
-    flow = insert_flow_particles(args.n_flow, box, base, rng, volume_fraction=0.3)
-    system = DEMSystem(flow, base, box, (math.sin(theta), 0.0, -math.cos(theta)),
-                       n_threads=args.threads)
-    warmup_steps = int(round(args.warmup / system.time_step))
-    chunk = 1000
-    for _ in tqdm(range(0, warmup_steps, chunk), desc="warm-up", unit="kstep"):
-        system.run(chunk)
-    height = float(system.positions[:, 2].max()) + 3.0
-    cg = CoarseGraining(box=box, z_min=-2.0, z_max=round(height / 0.05) * 0.05, dz=0.05,
-                        widths=(0.05, 1.0), theta=theta, n_threads=args.threads)
-    system.run(args.steps_per_snapshot)
-    cg.accumulate(system.snapshot())  # JIT warm-up, not timed
-    cg.profiles()
-    cg.reset()
-
-    dem, snap, acc = [], [], []
-    n_contacts = 0
-    for _ in tqdm(range(args.snapshots), desc="timed", unit="snapshot"):
-        t0 = time.perf_counter()
-        system.run(args.steps_per_snapshot)
-        t1 = time.perf_counter()
-        snapshot = system.snapshot()
-        t2 = time.perf_counter()
-        cg.accumulate(snapshot)
-        t3 = time.perf_counter()
-        dem.append(t1 - t0)
-        snap.append(t2 - t1)
-        acc.append(t3 - t2)
-        n_contacts += len(snapshot.contacts)
-    t0 = time.perf_counter()
-    cg.profiles()
-    t_profiles = time.perf_counter() - t0
-
-    n = args.snapshots
-    dem, snap, acc = (np.array(v) * 1e3 for v in (dem, snap, acc))  # ms
-    print(f"N = {args.n_flow}, box = {box}, theta = {args.theta_deg} deg, threads = "
-          f"{args.threads}, {n} snapshots every {args.steps_per_snapshot} steps, "
-          f"mean contacts/snapshot = {n_contacts / n:.0f}, grid points = {cg.z.size}")
-    print("per snapshot interval [ms]   median     mean")
-    for label, v in (("DEM run(25)", dem), ("snapshot()", snap),
-                     ("CG accumulate (w=0.05, 1)", acc)):
-        print(f"  {label:26s} {np.median(v):8.3f} {v.mean():8.3f}")
-    print(f"CG profiles() once: {t_profiles * 1e3:.1f} ms")
-    print(f"overhead accumulate / DEM:            median {np.median(acc) / np.median(dem):.1%}, "
-          f"total {acc.sum() / dem.sum():.1%}")
-    print(f"overhead (snapshot + accumulate)/DEM: median "
-          f"{(np.median(snap) + np.median(acc)) / np.median(dem):.1%}, "
-          f"total {(snap.sum() + acc.sum()) / dem.sum():.1%}")
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    print(f"single thread, {args.snapshots} intervals of {args.steps_per_snapshot} steps, "
+          "widths (0.05, 1), medians [µs per interval] and [ns per particle]")
+    print("snapshot(): public copy; view: DEMSystem._snapshot_view(), what run_chute hands to "
+          "CoarseGraining; ratios to the DEM time of the same intervals")
+    print(f"{'N':>5} {'M/N':>5} {'Z':>5} | {'DEM run':>8} {'snapshot':>8} {'view':>6} {'accum':>6} | "
+          f"{'ns/p DEM':>8} {'snap':>5} {'view':>5} {'acc':>5} | {'CG/DEM':>6} {'(v+CG)/DEM':>10} "
+          f"{'(s+CG)/DEM':>10} {'sum (v+CG)/DEM':>14} | profiles [ms]")
+    for n in args.cases:
+        r = measure(n, args.develop, args.snapshots, args.steps_per_snapshot)
+        dem, snap, view, acc = (np.median(r[k]) for k in ("dem", "snapshot", "view", "accumulate"))
+        total = (r["view"].sum() + r["accumulate"].sum()) / r["dem"].sum()
+        print(f"{n:>5} {r['contacts_per_particle']:5.2f} {r['developed'][1]:5.2f} | "
+              f"{dem * 1e6:8.0f} {snap * 1e6:8.0f} {view * 1e6:6.0f} {acc * 1e6:6.0f} | "
+              f"{dem / n * 1e9:8.0f} {snap / n * 1e9:5.0f} {view / n * 1e9:5.0f} {acc / n * 1e9:5.0f} | "
+              f"{acc / dem:6.1%} {(view + acc) / dem:10.1%} {(snap + acc) / dem:10.1%} "
+              f"{total:14.1%} | {r['profiles'] * 1e3:.1f}", flush=True)
+    print(f"uptime: {os.popen('uptime').read().strip()}")
     return 0
 
 

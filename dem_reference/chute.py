@@ -37,7 +37,6 @@ import json
 import math
 import os
 import signal
-import tempfile
 import threading
 import time as _time
 from dataclasses import dataclass, field
@@ -47,6 +46,8 @@ from typing import Any, Mapping, Sequence
 
 import h5py
 import numpy as np
+
+from rheology.atomic import atomic_path
 
 from .base import BaseParams, make_rough_base, random_sequential_addition
 from .lammps_io import read_data
@@ -626,30 +627,12 @@ def _read_tree(group: h5py.Group) -> dict[str, Any]:
     return out
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def _atomic_h5(path: Path, fill) -> None:
     """Write an HDF5 file via a temporary file in the same directory and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, make_parents=True, fsync=True) as tmp:
         with h5py.File(tmp, "w") as handle:
             fill(handle)
             handle.flush()
-        with open(tmp, "rb+") as raw:
-            os.fsync(raw.fileno())
-        os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def write_checkpoint(path, checkpoint: Mapping[str, Any]) -> None:
@@ -949,6 +932,7 @@ def run_chute(
     if checkpoint_every is not None:
         checkpoint_steps = max(1, round(checkpoint_every / params.sample_interval)) * sample_steps
     accumulator_types = [type(a).__name__ for a in accumulators]
+    views_ok = bool(accumulators) and all(getattr(a, "accepts_snapshot_views", False) for a in accumulators)
     mass = params.contact.mass
 
     rng = np.random.default_rng(params.seed)
@@ -1065,7 +1049,8 @@ def run_chute(
                 t = system.time
                 in_window = phase == "averaging" and steady_step < step <= end_step
                 if in_window and (step - steady_step) % snapshot_steps == 0:
-                    snap = system.snapshot()
+                    # accumulators that consume a snapshot at once may get views (no copies)
+                    snap = system._snapshot_view() if views_ok else system.snapshot()
                     for acc in accumulators:
                         acc.accumulate(snap)
                     n_snapshots += 1

@@ -422,6 +422,62 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
 
 
 @njit(cache=True)
+def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
+                        fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, ci, cj, cb, force,
+                        branch, point):
+    """``_contact_table`` without energies and torques, in one pass, into preallocated buffers of
+    at least as many rows as list entries; returns the number M of contacts written (rows [0, M)).
+    Same contact order and the same force arithmetic as ``_contact_table``."""
+    d2 = diameter * diameter
+    zero = np.zeros((1, 3))
+    k = 0
+    for kind in range(2):
+        is_base = kind == 1
+        ii = fb_i if is_base else ff_i
+        jj = fb_j if is_base else ff_j
+        shift = fb_shift if is_base else ff_shift
+        hist = fb_hist if is_base else ff_hist
+        last = fb_last if is_base else ff_last
+        partner = base if is_base else x
+        dn = dn_fb if is_base else dn_ff
+        dtg = dt_fb if is_base else dt_ff
+        scale = 0.5 if is_base else 1.0
+        for p in range(jj.shape[0]):
+            i = ii[p]
+            j = jj[p]
+            dx = x[i, 0] - partner[j, 0] + shift[p, 0]
+            dy = x[i, 1] - partner[j, 1] + shift[p, 1]
+            dz = x[i, 2] - partner[j, 2]
+            if dx * dx + dy * dy + dz * dz >= d2:
+                continue
+            if is_base:
+                vrx, vry, vrz = v[i, 0], v[i, 1], v[i, 2]
+                wx, wy, wz = 0.5 * w[i, 0], 0.5 * w[i, 1], 0.5 * w[i, 2]
+            else:
+                vrx, vry, vrz = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
+                wx, wy, wz = 0.5 * (w[i, 0] + w[j, 0]), 0.5 * (w[i, 1] + w[j, 1]), 0.5 * (w[i, 2] + w[j, 2])
+            alive = last[p] == stamp
+            h = hist if alive else zero
+            q = p if alive else 0
+            fx, fy, fz, tx, ty, tz = contact_force(dx, dy, dz, vrx, vry, vrz, wx, wy, wz, h, q, kn, kt, dn, dtg, mu,
+                                                   diameter, dt, False)
+            ci[k] = i
+            cj[k] = j
+            cb[k] = is_base
+            force[k, 0] = fx
+            force[k, 1] = fy
+            force[k, 2] = fz
+            branch[k, 0] = scale * dx
+            branch[k, 1] = scale * dy
+            branch[k, 2] = scale * dz
+            point[k, 0] = x[i, 0] - 0.5 * dx
+            point[k, 1] = x[i, 1] - 0.5 * dy
+            point[k, 2] = x[i, 2] - 0.5 * dz
+            k += 1
+    return k
+
+
+@njit(cache=True)
 def _static_forces(x, v, w, f, tq, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
                    fb_last, stamp, gx, gy, gz, mass, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt):
     """Forces and torques of the current state without advancing the history (set-up)."""
@@ -736,6 +792,34 @@ class DEMSystem:
         return Snapshot(
             time=self.time, positions=wrap(self._x, self.box), velocities=self._v.copy(),
             angular_velocities=self._w.copy(), contacts=contacts, box=self.box, mass=self.params.mass,
+            diameter=self.params.diameter,
+        )
+
+    def _snapshot_view(self) -> Snapshot:
+        """Internal fast path of :meth:`snapshot` for accumulators that consume a snapshot at
+        once (``run_chute`` uses it when every accumulator sets ``accepts_snapshot_views``).
+
+        Same contacts and forces as :meth:`snapshot`, but every array is a read-only *view*
+        of state or of contact buffers reused by the next call (valid only until the system
+        advances or this is called again), positions are not wrapped in x, y, and nothing
+        is allocated once the buffers are large enough.
+        """
+        pairs = self._pair_arrays()
+        rows = pairs[1].shape[0] + pairs[6].shape[0]
+        buffers = getattr(self, "_snapshot_buffers", None)
+        if buffers is None or buffers[0].shape[0] < rows:
+            rows = max(rows, 16) + rows // 4  # headroom: lists grow a little between rebuilds
+            buffers = (np.empty(rows, dtype=np.int64), np.empty(rows, dtype=np.int64),
+                       np.empty(rows, dtype=np.bool_), np.empty((rows, 3)), np.empty((rows, 3)),
+                       np.empty((rows, 3)))
+            self._snapshot_buffers = buffers
+        m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
+                                *buffers)
+        ci, cj, cb, force, branch, point = (self._readonly(b[:m]) for b in buffers)
+        contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
+        return Snapshot(
+            time=self.time, positions=self._readonly(self._x), velocities=self._readonly(self._v),
+            angular_velocities=self._readonly(self._w), contacts=contacts, box=self.box, mass=self.params.mass,
             diameter=self.params.diameter,
         )
 

@@ -206,6 +206,10 @@ class CoarseGraining:
     >>> cg.profiles(provenance={"seed": 1}).write("profiles.h5") # doctest: +SKIP
     """
 
+    #: ``accumulate`` uses the snapshot at once and keeps no reference to its arrays, so
+    #: ``run_chute`` may hand it ``DEMSystem._snapshot_view()`` (no copies).
+    accepts_snapshot_views = True
+
     def __init__(self, box, z_min, z_max, dz=0.05, widths=(0.05, 1.0), kernel="lucy",
                  mass=1.0, diameter=1.0, theta=None, descriptors=True, n_threads=1,
                  reference_velocity=None):

@@ -18,9 +18,10 @@ Contact line integrals (Eqs 10d-e, 15) use
 z_j and −Q/z_ij at z_i with kernel G, where G = 1 beyond the support is a step histogram
 (cumulative sum at the end) — for end points inside the binned range that histogram is
 just the δ^0 moment of the G set, so ``steps`` only holds end points below the range.
-Flow-flow end points are particle centres, so the charges are first summed per particle
-(``scatter_contacts``) and deposited once per particle (``gather_particles``): O(M) scalar
-adds plus O(N) moment deposits. Near-horizontal segments (|z_ij| < tau) instead add Q at
+Flow-flow end points (and the fabric charge of the particle end of base contacts) are
+particle centres, so these charges are first summed per particle (``scatter_contacts``) and
+deposited once per particle (``gather_particles``): O(M) scalar adds plus O(N) moment
+deposits. Near-horizontal segments (|z_ij| < tau) instead add Q at
 the midpoint with kernel W1 and Q z_ij²/24 with kernel W1'' (Taylor series), avoiding the
 cancellation of the difference quotient.
 
@@ -169,9 +170,9 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
                      inv_b, small_segment, charges, w_moments, s_moments, d2_moments, g_flow,
                      g_base, steps, start, stop):
     """Contacts [start, stop): flow-flow end-point charges ±Q/z_ij go to
-    ``charges[particle, 15]`` (deposited once per particle by ``gather_particles``); base
-    contacts (charges at the particle and the contact point, traction) and near-horizontal
-    segments are deposited directly."""
+    ``charges[particle, 15]`` (deposited once per particle by ``gather_particles``), as does
+    the fabric charge of the particle end of base contacts; their other charges, the
+    traction and near-horizontal segments are deposited directly."""
     nb = w_moments.shape[0]
     values = np.empty(15)
     for k in range(start, stop):
@@ -251,13 +252,18 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
                 _add_moments(d2_moments, jm, dm, values, scale, offset, 9)
                 _add_moments(d2_moments, jm, dm, values[9:], scale, C_FABRIC, 6)
             continue
-        # base contact: deposit both end points (contact point and particle centre) directly
+        # base contact: the particle-centre end point joins the particle's other charges
+        # (deposited once per particle by ``gather_particles``), the contact point is
+        # deposited directly
         inverse = 1.0 / bz
-        for z_point, sign in ((z_end, 1.0), (zi, -1.0)):
-            jp, dp = _locate(z_point, z_lo, inv_b, nb)
-            _add_endpoint(g_base, 0, steps, C_BASE, jp, dp, values, sign * inverse, 9)
-            _add_endpoint(g_flow, C_FABRIC, steps, C_FABRIC, jp, dp, values[9:],
-                          sign * inverse, 6)
+        ri = charges[i]
+        for q in range(6):
+            ri[C_FABRIC + q] -= inverse * values[9 + q]
+        jp, dp = _locate(zi, z_lo, inv_b, nb)
+        _add_endpoint(g_base, 0, steps, C_BASE, jp, dp, values, -inverse, 9)
+        jp, dp = _locate(z_end, z_lo, inv_b, nb)
+        _add_endpoint(g_base, 0, steps, C_BASE, jp, dp, values, inverse, 9)
+        _add_endpoint(g_flow, C_FABRIC, steps, C_FABRIC, jp, dp, values[9:], inverse, 6)
 
 
 @njit(cache=True)

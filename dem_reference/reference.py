@@ -9,35 +9,40 @@ profile files (``rheology.profiles`` schema) in ``dem_reference/data/reference/`
 per run, so the regenerated numbers equal the shipped ones (only the ``created`` and
 wall-time attributes differ).
 
-Choice of the runs (see ``docs/validation.md``): a 10 × 5 box with N = 600 flowing particles,
-h ≈ 10.8 d at ν ≈ 0.58 (the size of the paper's N = 2000 runs in its 20 × 10 box, ~2 × fewer
-particles than the smallest runs of its Figs 10–11). By Eq 2 (θ1_stop = 17.6°,
-θ2_stop = 32.3°, A = 3.84) the stopping angle of that height is θ_stop(10.8) ≈ 21.8°, and
-flows accelerate above θ_acc ≈ 29°. Inclinations 24°, 25.5°, 27° and 28° span the upper
-steady range, I ≈ 0.14–0.35: closer to θ_stop this small system flows intermittently (a
-23° trial run fluctuated by 14% rms in its mean velocity and kept decelerating). The compute
-budget (≤ 30 min of wall time on 2 shared cores: two runs in parallel, one numba thread
-each, ~1.4 s per time unit) sets the rest:
+Choice of the runs (details and measurements in ``docs/validation.md``): a 10 × 5 box,
+N = 600 flowing particles (h ≈ 11.5 d, the size of the paper's N = 2000 runs in its 20 × 10
+box) at 26°, 26.5°, 27.5° and 28°, and N = 1200 (h ≈ 22 d) at 24°; bulk I = 0.13–0.39. By
+Eq 2 (θ1_stop = 17.6°, θ2_stop = 32.3°, A = 3.84) θ_stop ≈ 21.8° at h = 10.8 and ≈ 20.0° at
+h = 22, and flows accelerate above θ_acc ≈ 29°. These are the runs that reached a steady
+state within the budget: thin runs at 23°–25° and at 27°, and the tall run at 25°, were still
+slowing down over their averaging windows (relative drift of the mean velocity −2% to −30%,
+significant at 2σ) and were left out. The compute budget (≤ 30 min of wall time on 2 shared
+cores, two runs in parallel with one numba thread each) sets the rest:
 
 - the start is the seeded random insertion with a Bagnold-shaped down-slope velocity whose
-  depth average is Pouliquen's flow rule ū = β √(g h cos θ) h/h_stop(θ), with h_stop from
-  Eq 2 and β = 0.17 (what a 24.5° trial run gave): it only shortens the transient;
+  depth average is the flow rule ū = β √(g h cos θ) h/h_stop(θ), with h_stop from Eq 2 and
+  β = 0.15 (trial runs gave 0.15–0.16): it only shortens the transient;
 - the run's steady-state detector (``dem_reference.chute``, defaults: relative drifts of
-  kinetic energy and mean velocity below max(5%, 2 standard errors) with the standard
-  errors corrected for autocorrelation) looks at a ``STEADY_WINDOW`` = 100 time-unit window:
-  in this small box the kinetic energy per particle fluctuates by ~10% rms with a
-  correlation time of ~16 time units (measured on a 24.5° trial run), so a fixed 5%
-  tolerance alone would reject steady flows by chance;
+  kinetic energy and mean velocity below max(5%, 2 standard errors), the errors corrected
+  for autocorrelation) looks at a ``STEADY_WINDOW`` = 200 time-unit window (250 for the tall
+  run), so every run flows at least that long before averaging (in this box E fluctuates by ~10% rms with a
+  correlation time of ~16 time units, and shorter windows accepted flows that were still
+  slowing down);
 - the averaging window is ``AVERAGING_TIME`` = 150 time units with a snapshot every
   ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
-  which the noise of the profiles reflects; stationarity over the window is checked again
+  which the noise of the profiles reflects; stationarity over the window is also recorded
   from block averages of the mean velocity (first half vs second half, provenance attributes
   ``stationarity_*``).
 
-Shipped files keep the fields the calibration and the comparison use, plus the contact and
-kinetic stress, fabric, traction and temperatures (:data:`REFERENCE_FIELDS`); the derived
-objective descriptors of σ^c, σ^k and F and the raw moments are dropped to keep each file a
-few hundred kB (they are recomputed from the tensors by ``rheology.tensors.decompose``).
+Measured: ``chute dem --reference --workers 2`` regenerates the five files from scratch in
+503 s of wall time on 2 shared cores, bitwise identical to the shipped ones.
+
+Shipped files keep the fields the calibration and the comparison use plus the contact and
+kinetic stress, traction, granular temperature and coordination number
+(:data:`REFERENCE_FIELDS`, 270–440 kB per file); the fabric, the reduced kinetic stress (Eq 34:
+already inside ``stress``), the objective descriptors and the raw moments are dropped — they
+are in the full-size profiles that ``chute dem --reference`` leaves in its work directory,
+and the descriptors are recomputed from the tensors by ``rheology.tensors.decompose``.
 """
 
 from __future__ import annotations
@@ -70,7 +75,7 @@ __all__ = [
 
 REFERENCE_BOX = (10.0, 5.0)
 REFERENCE_N_FLOW = 600
-REFERENCE_THETAS_DEG = (25.0, 26.0, 27.0, 28.0)
+REFERENCE_THETAS_DEG = (26.0, 26.5, 27.5, 28.0)
 #: Averaging window after the steady detection (time units; paper: 500).
 AVERAGING_TIME = 150.0
 #: Time between coarse-grained snapshots (paper: t_c/2 = 0.0025).
@@ -80,6 +85,11 @@ STEADY_WINDOW = 200.0
 MAX_TIME = 700.0
 #: β of the flow rule ū = β √(g h cos θ) h/h_stop(θ) that sets the initial mean velocity.
 FLOW_RULE_BETA = 0.15
+#: Taller runs at lower inclinations (h ≈ 23 d, θ_stop(23) ≈ 20.0°): longer detector window.
+TALL_N_FLOW = 1200
+TALL_THETAS_DEG = (24.0,)
+TALL_STEADY_WINDOW = 250.0
+TALL_MAX_TIME = 900.0
 #: Eq 2 of the paper.
 THETA1_STOP_DEG, THETA2_STOP_DEG, A_STOP = 17.6, 32.3, 3.84
 #: Volume fraction used for the flow height h in the start-up estimate.
@@ -87,14 +97,11 @@ START_VOLUME_FRACTION = 0.55
 #: Seed of every reference run (base and insertion).
 SEED = 2013
 
-#: Fields kept in the shipped files.
+#: Fields kept in the shipped files (the full set stays in the run's work directory).
 REFERENCE_FIELDS = (
-    "z", "density", "volume_fraction", "momentum_density", "velocity",
-    "stress", "contact_stress", "kinetic_stress", "reduced_kinetic_stress", "fabric",
-    "traction", "pressure", "granular_temperature", "reduced_granular_temperature",
-    "coordination_number", "shear_rate", "inertial_number",
-    "stress_pressure", "stress_deviatoric_ratio", "stress_eigenvalue_ratio",
-    "stress_orientation", "stress_lag_angle",
+    "z", "density", "volume_fraction", "velocity",
+    "stress", "contact_stress", "kinetic_stress", "traction",
+    "granular_temperature", "coordination_number", "shear_rate", "inertial_number",
 )
 
 
@@ -106,19 +113,24 @@ class ReferenceRun:
     params: object
 
 
-def _params(theta_deg: float):
+def _params(theta_deg: float, n_flow: int = REFERENCE_N_FLOW,
+            steady_window: float = STEADY_WINDOW, max_time: float = MAX_TIME):
     from .chute import ChuteParams
 
-    return ChuteParams(theta_deg=theta_deg, n_flow=REFERENCE_N_FLOW, box=REFERENCE_BOX,
-                       seed=SEED, max_time=MAX_TIME, averaging_time=AVERAGING_TIME,
-                       snapshot_interval=SNAPSHOT_INTERVAL, steady_window=STEADY_WINDOW,
+    return ChuteParams(theta_deg=theta_deg, n_flow=n_flow, box=REFERENCE_BOX,
+                       seed=SEED, max_time=max_time, averaging_time=AVERAGING_TIME,
+                       snapshot_interval=SNAPSHOT_INTERVAL, steady_window=steady_window,
                        n_threads=1)
 
 
 def reference_runs() -> tuple[ReferenceRun, ...]:
     """The definition of the dataset (built lazily: ChuteParams imports the DEM package)."""
-    return tuple(ReferenceRun(f"reference_theta{theta:g}", _params(theta))
+    thin = tuple(ReferenceRun(f"reference_theta{theta:g}", _params(theta))
                  for theta in REFERENCE_THETAS_DEG)
+    tall = tuple(ReferenceRun(f"reference_theta{theta:g}_n{TALL_N_FLOW}",
+                              _params(theta, TALL_N_FLOW, TALL_STEADY_WINDOW, TALL_MAX_TIME))
+                 for theta in TALL_THETAS_DEG)
+    return tall + thin  # longest first: two workers finish together
 
 
 def __getattr__(name):  # REFERENCE_RUNS without importing the DEM at module import
@@ -199,7 +211,7 @@ def reference_directory() -> Path:
 
 
 def reference_files(directory: str | os.PathLike | None = None) -> list[Path]:
-    """The shipped reference profile files, sorted by name.
+    """The shipped reference profile files, sorted by inclination.
 
     Raises
     ------
@@ -208,11 +220,17 @@ def reference_files(directory: str | os.PathLike | None = None) -> list[Path]:
         not generated yet): regenerate it with ``chute dem --reference``.
     """
     folder = reference_directory() if directory is None else Path(directory)
-    files = sorted(folder.glob("reference_theta*.h5"))
+    def inclination(path: Path) -> float:
+        try:
+            return float(path.stem.removeprefix("reference_theta").split("_")[0])
+        except ValueError:
+            return math.inf
+
+    files = sorted(folder.glob("reference_theta*.h5"), key=lambda p: (inclination(p), p.name))
     if not files:
         raise FileNotFoundError(
             f"no reference profiles (reference_theta*.h5) in {folder}; regenerate the dataset "
-            "with `chute dem --reference` (about 30 min on 2 cores)")
+            "with `chute dem --reference --workers 2` (measured: 503 s on 2 cores)")
     return files
 
 

@@ -437,6 +437,20 @@ class RelationFit:
     covariance: np.ndarray
     residuals: np.ndarray
     inertial_number: np.ndarray
+    at_bound: tuple[bool, ...] = ()
+
+    @property
+    def undetermined(self) -> tuple[str, ...]:
+        """Parameters the data do not determine: at a bound of the fit, or, for the
+        three-parameter friction laws (Eqs 40d, 41), with a standard error larger than their
+        magnitude (the I range of the data is too narrow for the curvature)."""
+        names = []
+        nonlinear = self.key in ("friction", "deviatoric_ratio")
+        for k, name in enumerate(self.parameter_names):
+            bound = bool(self.at_bound[k]) if self.at_bound else False
+            if bound or (nonlinear and self.errors[k] > abs(self.values[k])):
+                names.append(name)
+        return tuple(names)
 
     @property
     def rms(self) -> float:
@@ -458,7 +472,8 @@ class RelationFit:
         return {"equation": self.equation,
                 "values": dict(zip(self.parameter_names, map(float, self.values))),
                 "errors": dict(zip(self.parameter_names, map(float, self.errors))),
-                "rms_residual": self.rms, "n_points": int(self.residuals.size)}
+                "rms_residual": self.rms, "n_points": int(self.residuals.size),
+                "undetermined": list(self.undetermined)}
 
 
 _SPEC_BY_KEY = {spec.key: spec for spec in _RELATIONS}
@@ -501,8 +516,11 @@ def _fit_relation(spec: _RelationSpec, I: np.ndarray, y: np.ndarray) -> Relation
             f"fit of {spec.equation}: parameters {spec.parameter_names} are not determined by "
             f"the data (singular covariance; I spans [{I.min():.4g}, {I.max():.4g}])")
     residuals = y - spec.function(I, *values)
+    low, high = np.broadcast_to(bounds[0], len(values)), np.broadcast_to(bounds[1], len(values))
+    at_bound = tuple(bool(np.isclose(v, a, rtol=1e-6, atol=1e-9) or np.isclose(v, b, rtol=1e-6))
+                     for v, a, b in zip(values, low, high))
     return RelationFit(spec.key, spec.equation, spec.parameter_names, np.asarray(values),
-                       errors, np.asarray(covariance), residuals, I.copy())
+                       errors, np.asarray(covariance), residuals, I.copy(), at_bound)
 
 
 # ---------------------------------------------------------------------------------------
@@ -568,6 +586,11 @@ class CalibrationResult:
         return int(self.data.bulk.sum())
 
     @property
+    def undetermined(self) -> tuple[str, ...]:
+        """Coefficients the data do not determine (see :attr:`RelationFit.undetermined`)."""
+        return tuple(name for fit in self.fits.values() for name in fit.undetermined)
+
+    @property
     def n_fitted(self) -> int:
         return int(self.data.fitted.sum())
 
@@ -591,7 +614,12 @@ class CalibrationResult:
             paper_text = "—" if not math.isfinite(paper) else f"{paper:.4g}"
             if paper_error is not None:
                 paper_text += f" ± {paper_error:g}"
-            lines.append(f"{name:<17}{value:>12.5g} {error:>11.2g}   {paper_text:>10}")
+            flag = "   (undetermined)" if name in self.undetermined else ""
+            lines.append(f"{name:<17}{value:>12.5g} {error:>11.2g}   {paper_text:>10}{flag}")
+        if self.undetermined:
+            I = self.data["inertial_number"][self.data.fitted]
+            lines.append(f"undetermined: at a fit bound or error > |value|; the bulk data span only "
+                         f"I = {I.min():.3g}-{I.max():.3g}")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -608,6 +636,7 @@ class CalibrationResult:
             "sources": [s.to_dict() for s in self.sources],
             "n_bulk": self.n_bulk,
             "n_fitted": self.n_fitted,
+            "undetermined": list(self.undetermined),
         }
 
     def to_json(self, **kwargs) -> str:

@@ -207,6 +207,6 @@ def run_compare(args: argparse.Namespace) -> int:
     print()
     print(comparison.format_table())
     written = write_report(comparison, args.output,
-                           command="chute compare " + " ".join(args.profiles))
+                           command=" ".join(["chute compare", *args.profiles]))
     print(f"report: {written[0]} ({len(written) - 1} more files in {args.output})")
     return 0

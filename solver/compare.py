@@ -222,7 +222,8 @@ class Comparison:
             paper_text = "—" if not math.isfinite(paper) else f"{paper:.4g}"
             if paper_error is not None:
                 paper_text += f" ± {paper_error:g}"
-            out.append(f"| {name} | {value:.4g} ± {error:.2g} | {paper_text} |")
+            flag = " (undetermined)" if name in cal.undetermined else ""
+            out.append(f"| {name} | {value:.4g} ± {error:.2g}{flag} | {paper_text} |")
         out += ["", "## Runs", "", "| run | θ [deg] | N | surface z | bulk z range | bulk I | "
                 "bulk / fitted points |", "|---|---|---|---|---|---|---|"]
         for s in cal.sources:

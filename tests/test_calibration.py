@@ -59,6 +59,15 @@ def test_anisotropic_coefficients_recovered_within_uncertainty():
         _assert_within(result, name, truth)
     _assert_within(result, "nu_0", DENSITY.nu_0)
     _assert_within(result, "slope", DENSITY.slope)
+    assert result.undetermined == ()  # I = 0.04-0.36 determines the friction laws
+
+
+def test_narrow_inertial_number_range_flags_the_friction_law():
+    # I = 0.25-0.36 only (like the shipped DEM data) and noisy: the curvature of Eq 41 is lost
+    model = MuIRheology(TRUE_MU_I)
+    result = calibrate(_profiles(model, noise=0.03, seed0=110, thetas=(27.0, 28.0, 29.0)))
+    assert set(result.undetermined) & {"theta1_deg", "theta2_deg", "I0"}
+    assert "(undetermined)" in result.format_table()
 
 
 def test_mu_i_coefficients_recovered_and_isotropic_descriptors_vanish():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rheology import AnisotropicRheology
-from rheology.calibration import synthetic_profiles
+from rheology.calibration import PARTICLE_DENSITY, synthetic_profiles
 from solver.cli import main
 from solver.compare import compare, write_report
 
@@ -87,10 +87,14 @@ def test_shipped_data_are_steady_chute_flows(shipped):
         # momentum balance (Eqs 28, 36): bulk friction -σxz/σzz = tan θ
         mu = -dem.fields["sigma_xz"][bulk] / dem.fields["sigma_zz"][bulk]
         assert np.median(mu) == pytest.approx(math.tan(theta), rel=0.03)
-        # σ_zz near the base approaches the weight M g cos θ (Sec. V C)
+        # lithostatic relation (Eq 36): σ_zz(z) = ∫_z^∞ ρ g cos θ dz' in the bulk
         z = dem.fields["z"]
-        base_stress = np.interp(1.0, z, dem.fields["sigma_zz"])
-        assert base_stress == pytest.approx(dem.mass * math.cos(theta), rel=0.15)
+        rho = np.nan_to_num(PARTICLE_DENSITY * dem.fields["volume_fraction"])
+        segments = 0.5 * (rho[1:] + rho[:-1]) * np.diff(z)
+        weight_above = np.concatenate([np.cumsum(segments[::-1])[::-1], [0.0]]) * math.cos(theta)
+        np.testing.assert_allclose(dem.fields["sigma_zz"][bulk], weight_above[bulk], rtol=0.03)
+        # and the whole column weighs N m g cos θ/(lx ly)
+        assert weight_above[0] == pytest.approx(dem.mass * math.cos(theta), rel=0.01)
         for model in item.models:
             if model.profile is not None:
                 assert model.profile.mass == pytest.approx(dem.mass, rel=1e-6)

@@ -9,12 +9,15 @@ from dem_reference.chute import ChuteParams
 from dem_reference.sweep import SweepTask, run_sweep, sweep_tasks
 from rheology.profiles import Profiles
 
-# Tiny runs of ~600 steps: the detector is made permissive so that the runs are declared
-# steady after 0.04 time units and averaged over 0.02 (this tests the machinery, not physics).
-TINY = ChuteParams(n_flow=60, box=(4.0, 4.0), seed=3, sample_interval=0.01, steady_window=0.04,
-                   drift_tolerance=1e6, averaging_time=0.02, max_time=1.0,
-                   snapshot_interval=0.0025)
-THETAS = (22.0, 26.0)
+# Tiny runs (a few hundred steps after the inserted particles have fallen onto the base, about
+# 4 time units): the detector is made permissive (huge drift tolerance, tiny arrest threshold,
+# gentle slopes so that E is not rising) so that the runs are declared steady just after the
+# fall and averaged over 0.5 time units. This tests the machinery, not physics.
+TINY = ChuteParams(n_flow=60, box=(4.0, 4.0), seed=3, sample_interval=0.05, steady_window=2.0,
+                   drift_tolerance=1e6, averaging_time=0.5, max_time=10.0,
+                   snapshot_interval=0.01, arrest_kinetic_energy=1e-12,
+                   insertion_volume_fraction=0.35)
+THETAS = (2.0, 4.0)
 N_FLOWS = (50, 60)
 
 
@@ -54,11 +57,14 @@ def serial(tmp_path_factory):
 def test_sweep_covers_the_product_and_runs_differ(serial):
     outcomes, profiles = serial
     assert [(o.theta_deg, o.n_flow) for o in outcomes] == [(t, n) for t in THETAS for n in N_FLOWS]
-    # mass: ∫ρ dz = N m/(lx ly) for each run (different N give different profiles)
+    # mass: ∫ρ dz = N m/(lx ly) for each run (different N give different profiles); at
+    # w = 0.05 the trapezoid rule on a grid as coarse as the kernel costs ~1e-4, at w = 1 the
+    # kernel of the lowest particles reaches below the grid's z_min = -1 (a ~0.2% deficit)
     for outcome in outcomes:
-        w1 = profiles[outcome.name].width(1.0)
-        mass = np.trapezoid(w1["density"], w1["z"])
-        assert mass == pytest.approx(outcome.n_flow / 16.0, rel=1e-6)
+        for width, tolerance in ((0.05, 1e-3), (1.0, 1e-2)):
+            profile = profiles[outcome.name].width(width)
+            mass = np.trapezoid(profile["density"], profile["z"])
+            assert mass == pytest.approx(outcome.n_flow / 16.0, rel=tolerance)
 
 
 def test_dask_local_cluster_equals_serial(serial, tmp_path):

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+from rheology.atomic import atomic_write_text
+
 # shared with `chute dem` (grid, accumulator, provenance, profiles file of one run)
 from .profiles_run import coarse_graining_range, make_coarse_graining, run_provenance, write_run_profiles
 
@@ -260,9 +262,7 @@ def run_task(task: SweepTask) -> SweepOutcome:
     path = None if written is None else str(written)
     summary = task.work_directory / "outcome.json"
     outcome = _outcome(task, result, path)
-    tmp = summary.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(outcome.to_dict(), indent=2))
-    os.replace(tmp, summary)
+    atomic_write_text(summary, json.dumps(outcome.to_dict(), indent=2))
     return outcome
 
 

@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from .anisotropic import AnisotropicRheology
+from .atomic import atomic_path
 from .calibration import PAPER_ANISOTROPIC, PAPER_MU_I, CalibrationResult
 from .mu_i import MuIRheology
 
@@ -185,7 +186,8 @@ def write_calibration_figures(result: CalibrationResult, directory: str | os.Pat
         fig = function(result)
         for fmt in formats:
             path = os.path.join(os.fspath(directory), f"{name}.{fmt}")
-            fig.savefig(path, dpi=110)
+            with atomic_path(path, suffix=f".{fmt}") as tmp:
+                fig.savefig(tmp, dpi=110, format=fmt)
             written.append(path)
         plt.close(fig)
     return written

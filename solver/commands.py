@@ -12,7 +12,8 @@ import argparse
 import math
 import os
 import sys
-import tempfile
+
+from rheology.atomic import atomic_path
 
 __all__ = ["register", "run_solve", "run_compare", "RHEOLOGY_CHOICES"]
 
@@ -116,17 +117,8 @@ def _write_figure(profiles, path: str) -> None:
     axes[0].set_ylabel("z (d)")
     first = profiles[0]
     figure.suptitle(f"steady chute flow, theta = {first.theta_deg:g} deg, h = {first.height:g}")
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(suffix=".png.tmp", dir=directory)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".png.tmp") as tmp:
         figure.savefig(tmp, format="png", dpi=120)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def run_solve(args: argparse.Namespace) -> int:

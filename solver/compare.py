@@ -31,6 +31,7 @@ import numpy as np
 from scipy.integrate import trapezoid
 
 from rheology import AnisotropicRheology, MuIRheology
+from rheology.atomic import atomic_path, atomic_write_text
 from rheology.calibration import (
     PARTICLE_DENSITY,
     PAPER_ANISOTROPIC,
@@ -467,13 +468,15 @@ def write_report(comparison: Comparison, directory: str | os.PathLike,
     figures = []
     path = os.path.join(directory, "compare_summary.png")
     fig = plot_summary(comparison)
-    fig.savefig(path, dpi=110)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     figures.append(path)
     for item in comparison.inclinations:
         path = os.path.join(directory, f"compare_theta_{item.theta_deg:g}.png")
         fig = plot_inclination(item)
-        fig.savefig(path, dpi=100)
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=100)
         plt.close(fig)
         figures.append(path)
     if calibration_figures:
@@ -493,7 +496,4 @@ def write_report(comparison: Comparison, directory: str | os.PathLike,
 
 
 def _write_text(path: str, text: str) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as handle:
-        handle.write(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)

@@ -35,7 +35,8 @@ cores, two runs in parallel with one numba thread each) sets the rest:
   ``stationarity_*``).
 
 Measured: ``chute dem --reference --workers 2`` regenerates the five files from scratch in
-503 s of wall time on 2 shared cores, bitwise identical to the shipped ones.
+6 min 43 s – 7 min 09 s of wall time on an idle 2-core machine, bitwise identical to the
+shipped ones (docs/validation.md).
 
 Shipped files keep the fields the calibration and the comparison use plus the contact and
 kinetic stress, traction, granular temperature and coordination number
@@ -230,7 +231,7 @@ def reference_files(directory: str | os.PathLike | None = None) -> list[Path]:
     if not files:
         raise FileNotFoundError(
             f"no reference profiles (reference_theta*.h5) in {folder}; regenerate the dataset "
-            "with `chute dem --reference --workers 2` (measured: 503 s on 2 cores)")
+            "with `chute dem --reference --workers 2` (measured: about 7 min on 2 cores)")
     return files
 
 

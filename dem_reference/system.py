@@ -345,7 +345,6 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
     advancing the history: (i, j, is_base, force, branch, point, energy, torque).
     Histories are those of the last force evaluation (``last == stamp``), else zero."""
     d2 = diameter * diameter
-    zero = np.zeros((1, 3))
     m = 0
     for p in range(ff_j.shape[0]):
         i = ff_i[p]
@@ -369,65 +368,20 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
     branch = np.empty((m, 3))
     point = np.empty((m, 3))
     energy = np.empty(m)
-    k = 0
-    for kind in range(2):
-        is_base = kind == 1
-        ii = fb_i if is_base else ff_i
-        jj = fb_j if is_base else ff_j
-        shift = fb_shift if is_base else ff_shift
-        hist = fb_hist if is_base else ff_hist
-        last = fb_last if is_base else ff_last
-        partner = base if is_base else x
-        dn = dn_fb if is_base else dn_ff
-        dtg = dt_fb if is_base else dt_ff
-        for p in range(jj.shape[0]):
-            i = ii[p]
-            j = jj[p]
-            dx = x[i, 0] - partner[j, 0] + shift[p, 0]
-            dy = x[i, 1] - partner[j, 1] + shift[p, 1]
-            dz = x[i, 2] - partner[j, 2]
-            if dx * dx + dy * dy + dz * dz >= d2:
-                continue
-            if is_base:
-                vrx, vry, vrz = v[i, 0], v[i, 1], v[i, 2]
-                wx, wy, wz = 0.5 * w[i, 0], 0.5 * w[i, 1], 0.5 * w[i, 2]
-            else:
-                vrx, vry, vrz = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
-                wx, wy, wz = 0.5 * (w[i, 0] + w[j, 0]), 0.5 * (w[i, 1] + w[j, 1]), 0.5 * (w[i, 2] + w[j, 2])
-            alive = last[p] == stamp
-            h = hist if alive else zero
-            q = p if alive else 0
-            fx, fy, fz, tx, ty, tz = contact_force(dx, dy, dz, vrx, vry, vrz, wx, wy, wz, h, q, kn, kt, dn, dtg, mu,
-                                                   diameter, dt, False)
-            ci[k] = i
-            cj[k] = j
-            cb[k] = is_base
-            force[k, 0] = fx
-            force[k, 1] = fy
-            force[k, 2] = fz
-            torque[k, 0] = tx
-            torque[k, 1] = ty
-            torque[k, 2] = tz
-            # flow-flow: r_i - r_j; base: a_ik = r_i - c_ik with c the middle of the overlap
-            scale = 0.5 if is_base else 1.0
-            branch[k, 0] = scale * dx
-            branch[k, 1] = scale * dy
-            branch[k, 2] = scale * dz
-            point[k, 0] = x[i, 0] - 0.5 * dx
-            point[k, 1] = x[i, 1] - 0.5 * dy
-            point[k, 2] = x[i, 2] - 0.5 * dz
-            energy[k] = contact_energy(dx, dy, dz, h, q, kn, kt, diameter)
-            k += 1
+    _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
+                        fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, ci, cj, cb, force,
+                        branch, point, True, torque, energy)
     return ci, cj, cb, force, branch, point, energy, torque
 
 
 @njit(cache=True)
 def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
                         fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, ci, cj, cb, force,
-                        branch, point):
-    """``_contact_table`` without energies and torques, in one pass, into preallocated buffers of
-    at least as many rows as list entries; returns the number M of contacts written (rows [0, M)).
-    Same contact order and the same force arithmetic as ``_contact_table``."""
+                        branch, point, with_extras, torque, energy):
+    """The contact table of the current state, in one pass, into preallocated buffers of at least
+    as many rows as list entries; returns the number M of contacts written (rows [0, M)).
+    With ``with_extras`` also the torque on i and the elastic energy of each contact
+    (``_contact_table``); without, the snapshot fast path skips them (pass empty arrays)."""
     d2 = diameter * diameter
     zero = np.zeros((1, 3))
     k = 0
@@ -473,6 +427,11 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
             point[k, 0] = x[i, 0] - 0.5 * dx
             point[k, 1] = x[i, 1] - 0.5 * dy
             point[k, 2] = x[i, 2] - 0.5 * dz
+            if with_extras:
+                torque[k, 0] = tx
+                torque[k, 1] = ty
+                torque[k, 2] = tz
+                energy[k] = contact_energy(dx, dy, dz, h, q, kn, kt, diameter)
             k += 1
     return k
 
@@ -814,7 +773,7 @@ class DEMSystem:
                        np.empty((rows, 3)))
             self._snapshot_buffers = buffers
         m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
-                                *buffers)
+                                *buffers, False, np.empty((0, 3)), np.empty(0))
         ci, cj, cb, force, branch, point = (self._readonly(b[:m]) for b in buffers)
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
         return Snapshot(

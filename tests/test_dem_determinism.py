@@ -174,3 +174,20 @@ def test_split_run_equals_unbroken_run_large(n_threads):
     a, b = whole.get_state(), second.get_state()
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+
+
+def test_snapshot_view_equals_snapshot():
+    """The no-copy snapshot path used by run_chute gives the contacts of ``snapshot()``."""
+    x, xb, box, v, w = _dense_gas(1)
+    system = DEMSystem(x, xb, box=box, gravity=(0.3, 0.0, -1.0), velocities=v, angular_velocities=w,
+                       n_threads=1)
+    system.run(50)
+    copy = system.snapshot()
+    view = system._snapshot_view()
+    assert copy.contacts.i.size > 0
+    for name in ("i", "j", "is_base", "force", "branch", "contact_point"):
+        np.testing.assert_array_equal(getattr(view.contacts, name), getattr(copy.contacts, name), err_msg=name)
+    np.testing.assert_array_equal(view.velocities, copy.velocities)
+    # positions of the view are not wrapped into the box; the wrapped ones agree modulo the box
+    np.testing.assert_allclose(np.mod(view.positions[:, :2], box), copy.positions[:, :2], atol=1e-12)
+    assert not view.contacts.force.flags.writeable

@@ -49,6 +49,9 @@ AUTO_PARALLEL_MIN_PARTICLES = 1500
 # With several threads, the O(N) reduce/kick/drift loop runs in its own parallel region only
 # from this size on (a numba parallel region costs ~5 µs here, the loop ~7 ns per particle).
 PARALLEL_FINISH_MIN_PARTICLES = 1500
+# Empty outputs for the snapshot fast path, which skips torques and energies (no allocation per call).
+_NO_TORQUES = np.empty((0, 3))
+_NO_ENERGIES = np.empty(0)
 
 
 class SimulationBlowUpError(RuntimeError):
@@ -773,7 +776,7 @@ class DEMSystem:
                        np.empty((rows, 3)))
             self._snapshot_buffers = buffers
         m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
-                                *buffers, False, np.empty((0, 3)), np.empty(0))
+                                *buffers, False, _NO_TORQUES, _NO_ENERGIES)
         ci, cj, cb, force, branch, point = (self._readonly(b[:m]) for b in buffers)
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
         return Snapshot(

@@ -154,12 +154,16 @@ def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, floa
             count += engine._select(0, fbj.shape[0], x, base, fbi, fbj, fbs, selb, d2)
         return count
 
+    ffo, fbo = system._lists["ff_off"], system._lists["fb_off"]
+    split = np.array([0, n], dtype=np.int64)  # one chunk: every row
+
     @njit
-    def forces(k, x, v, w, base, ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl, sel, selb, scratch, fbuf, tbuf,
-               stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
+    def forces(k, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl, split, sel, selb,
+               scratch, fbuf, tbuf, stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
         for q in range(k):
-            engine._chunk_forces(0, 1, x, v, w, base, ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl, sel, selb,
-                                 scratch, fbuf[0], tbuf[0], stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt)
+            engine._chunk_forces(0, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl,
+                                 sel, selb, scratch, fbuf[0], tbuf[0], stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d,
+                                 dt)
 
     @njit
     def finish(k, x, v, w, f, tq, ref, fbuf, tbuf):
@@ -177,8 +181,8 @@ def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, floa
 
     d2 = system.params.diameter ** 2
     t_select, count = best(select_only, x, base, ffi, ffj, ffs, fbi, fbj, fbs, sel, selb, d2)
-    t_forces, _ = best(forces, x, v, w, base, ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl, sel, selb, scratch,
-                       fbuf, tbuf, system.step_count + 1, *law)
+    t_forces, _ = best(forces, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl, split,
+                       sel, selb, scratch, fbuf, tbuf, system.step_count + 1, *law)
     xx, vv, ww = x.copy(), v.copy(), w.copy()
     t_finish, _ = best(finish, xx, vv, ww, np.zeros((n, 3)), np.zeros((n, 3)), xx.copy(), fbuf, tbuf)
     rebuild_times = []

@@ -30,6 +30,7 @@ __all__ = [
     "check_box_for_cutoff",
     "row_index",
     "transfer_history",
+    "transfer_history_renumbered",
     "wrap_positions_inplace",
 ]
 
@@ -295,6 +296,62 @@ def transfer_history(
                     new_hist[p, 0] = old_hist[q, 0]
                     new_hist[p, 1] = old_hist[q, 1]
                     new_hist[p, 2] = old_hist[q, 2]
+                    new_last[p] = old_last[q]
+                    break
+
+
+@njit(cache=True)
+def transfer_history_renumbered(
+    old_off, old_j, old_shift, old_hist, old_last, x_old, new_off, new_j, new_shift, new_hist, new_last,
+    x_new, order, flow_partners, partner_old, partner_new, lx, ly, valid_stamp,
+):
+    """:func:`transfer_history` across a renumbering of the flowing particles.
+
+    New particle ``a`` is old particle ``order[a]``. For flow-flow lists
+    (``flow_partners``) partners are renumbered too, and a half-list pair may change rows:
+    an entry (a, b) is first looked for as (order[a], order[b]) in old row order[a], then as
+    (order[b], order[a]) in old row order[b], whose tangential spring is then negated
+    (ξ_ba = −ξ_ab: the relative velocity changes sign). Base partners keep their index.
+    The periodic image is matched as in :func:`transfer_history` (x-y separations within
+    half a box), with ``x_old`` the pre-wrap old positions (old numbering) and ``x_new`` the
+    wrapped new ones.
+    """
+    n = new_off.shape[0] - 1
+    for a in range(n):
+        i = order[a]
+        for p in range(new_off[a], new_off[a + 1]):
+            new_hist[p, 0] = 0.0
+            new_hist[p, 1] = 0.0
+            new_hist[p, 2] = 0.0
+            new_last[p] = -1
+            b = new_j[p]
+            j = order[b] if flow_partners else b
+            sx = x_new[a, 0] - partner_new[b, 0] + new_shift[p, 0]
+            sy = x_new[a, 1] - partner_new[b, 1] + new_shift[p, 1]
+            found = False
+            for q in range(old_off[i], old_off[i + 1]):
+                if old_j[q] != j or old_last[q] != valid_stamp:
+                    continue
+                ox = x_old[i, 0] - partner_old[j, 0] + old_shift[q, 0]
+                oy = x_old[i, 1] - partner_old[j, 1] + old_shift[q, 1]
+                if abs(ox - sx) < 0.5 * lx and abs(oy - sy) < 0.5 * ly:
+                    new_hist[p, 0] = old_hist[q, 0]
+                    new_hist[p, 1] = old_hist[q, 1]
+                    new_hist[p, 2] = old_hist[q, 2]
+                    new_last[p] = old_last[q]
+                    found = True
+                    break
+            if found or not flow_partners:
+                continue
+            for q in range(old_off[j], old_off[j + 1]):  # the pair was listed from j's side
+                if old_j[q] != i or old_last[q] != valid_stamp:
+                    continue
+                ox = x_old[j, 0] - x_old[i, 0] + old_shift[q, 0]
+                oy = x_old[j, 1] - x_old[i, 1] + old_shift[q, 1]
+                if abs(ox + sx) < 0.5 * lx and abs(oy + sy) < 0.5 * ly:
+                    new_hist[p, 0] = -old_hist[q, 0]
+                    new_hist[p, 1] = -old_hist[q, 1]
+                    new_hist[p, 2] = -old_hist[q, 2]
                     new_last[p] = old_last[q]
                     break
 

@@ -64,6 +64,7 @@ __all__ = [
     "REFERENCE_FIELDS",
     "ReferenceRun",
     "REFERENCE_RUNS",
+    "select_runs",
     "reference_directory",
     "reference_files",
     "run_reference",
@@ -91,6 +92,11 @@ TALL_N_FLOW = 1200
 TALL_THETAS_DEG = (24.0,)
 TALL_STEADY_WINDOW = 250.0
 TALL_MAX_TIME = 900.0
+#: Deep runs near the stopping angle (h ≈ 36 d, θ_stop(36) ≈ 19.1°): slower, longer transients.
+DEEP_N_FLOW = 2000
+DEEP_THETAS_DEG = (21.0, 22.0, 23.0, 25.0)
+DEEP_STEADY_WINDOW = 300.0
+DEEP_MAX_TIME = 1500.0
 #: Eq 2 of the paper.
 THETA1_STOP_DEG, THETA2_STOP_DEG, A_STOP = 17.6, 32.3, 3.84
 #: Volume fraction used for the flow height h in the start-up estimate.
@@ -131,7 +137,31 @@ def reference_runs() -> tuple[ReferenceRun, ...]:
     tall = tuple(ReferenceRun(f"reference_theta{theta:g}_n{TALL_N_FLOW}",
                               _params(theta, TALL_N_FLOW, TALL_STEADY_WINDOW, TALL_MAX_TIME))
                  for theta in TALL_THETAS_DEG)
-    return tall + thin  # longest first: two workers finish together
+    deep = tuple(ReferenceRun(f"reference_theta{theta:g}_n{DEEP_N_FLOW}",
+                              _params(theta, DEEP_N_FLOW, DEEP_STEADY_WINDOW, DEEP_MAX_TIME))
+                 for theta in DEEP_THETAS_DEG)
+    return deep + tall + thin  # longest first: two workers finish together
+
+
+def select_runs(names: Sequence[str] | None = None) -> tuple[ReferenceRun, ...]:
+    """The reference runs named in ``names`` (file stems), all of them if None.
+
+    Raises
+    ------
+    ValueError
+        If a name is not a reference run (the message lists the valid names).
+    """
+    runs = reference_runs()
+    if names is None:
+        return runs
+    known = {run.name: run for run in runs}
+    unknown = [name for name in names if name not in known]
+    if unknown:
+        raise ValueError(f"unknown reference run(s) {', '.join(unknown)}; "
+                         f"the reference runs are {', '.join(known)}")
+    if not names:
+        raise ValueError("select_runs: no run names given (None selects all)")
+    return tuple(run for run in runs if run.name in set(names))
 
 
 def __getattr__(name):  # REFERENCE_RUNS without importing the DEM at module import
@@ -249,7 +279,8 @@ def slim_profiles(profiles, fields: Sequence[str] = REFERENCE_FIELDS):
 
 def run_reference(directory: str | os.PathLike | None = None,
                   work_directory: str | os.PathLike = "chute-reference-work",
-                  workers: int = 1, scheduler=None, progress: bool = True):
+                  workers: int = 1, scheduler=None, progress: bool = True,
+                  only: Sequence[str] | None = None):
     """Run the reference dataset and write its profile files.
 
     Parameters
@@ -263,6 +294,10 @@ def run_reference(directory: str | os.PathLike | None = None,
     scheduler : str or distributed.Client, optional
         Dask scheduler instead of local processes.
     progress : bool
+    only : sequence of str, optional
+        Names (file stems, e.g. ``reference_theta22_n2000``) of the runs to regenerate;
+        default all. The runs are independent, so a subset gives the same files as a full
+        regeneration.
 
     Returns
     -------
@@ -280,7 +315,7 @@ def run_reference(directory: str | os.PathLike | None = None,
                        bagnold_velocity_scale=start_velocity_scale(run.params),
                        extra_provenance={"dataset": "dem_reference.reference",
                                          "regenerate": "chute dem --reference"})
-             for run in reference_runs()]
+             for run in select_runs(only)]
     outcomes = run_sweep(tasks, workers=workers, scheduler=scheduler, progress=progress)
     written = []
     for outcome in outcomes:

@@ -361,6 +361,9 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
                             "rerun the same command to resume")
     group.add_argument("--reference-dir", type=Path, default=None,
                        help="write the reference profiles here instead of the package data directory")
+    group.add_argument("--reference-runs", nargs="+", default=None, metavar="NAME",
+                       help="with --reference: regenerate only these runs (file stems, "
+                            "e.g. reference_theta22_n2000)")
     group.add_argument("--sweep-theta-deg", type=float, nargs="+", default=None, metavar="THETA",
                        help="inclinations of a sweep (degrees)")
     group.add_argument("--sweep-n-flow", type=int, nargs="+", default=None, metavar="N",
@@ -379,8 +382,11 @@ def handle_sweep_arguments(args: argparse.Namespace) -> int | None:
         work = args.output if args.output is not None else Path("chute-reference-work")
         outcomes = run_reference(directory=args.reference_dir, work_directory=work,
                                  workers=args.workers or os.cpu_count() or 1,
-                                 scheduler=args.scheduler, progress=not args.no_progress)
+                                 scheduler=args.scheduler, progress=not args.no_progress,
+                                 only=args.reference_runs)
         return _report(outcomes)
+    if getattr(args, "reference_runs", None) is not None:
+        raise ValueError("--reference-runs needs --reference")
     if getattr(args, "sweep_theta_deg", None) is None:
         if getattr(args, "sweep_n_flow", None) is not None:
             raise ValueError("--sweep-n-flow needs --sweep-theta-deg")

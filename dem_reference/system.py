@@ -36,7 +36,10 @@ from .contact import (
 )
 from .integrate import VELOCITY_LIMIT, half_kick_and_drift
 from .params import ContactParams
-from .partition import build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace
+from .partition import (
+    build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, transfer_history_renumbered,
+    wrap_positions_inplace,
+)
 from .snapshot import Contacts, Snapshot
 from .space import validate_box, wrap
 
@@ -49,6 +52,13 @@ AUTO_PARALLEL_MIN_PARTICLES = 1500
 # With several threads, the O(N) reduce/kick/drift loop runs in its own parallel region only
 # from this size on (a numba parallel region costs ~5 µs here, the loop ~7 ns per particle).
 PARALLEL_FINISH_MIN_PARTICLES = 1500
+# With several threads, particles are renumbered by height every this many steps (see
+# ``DEMSystem``, ``renumber_interval``): each thread's chunk is then a slab of the flow whose
+# partners are mostly its own, instead of cache lines that the other core writes every step.
+DEFAULT_RENUMBER_INTERVAL = 5000
+# Cost of a touching pair relative to a listed, non-touching one (selection pass only), used
+# to split the particles into work chunks of equal cost (~31 ns against ~3 ns here).
+CONTACT_COST_IN_LIST_ENTRIES = 10.0
 # Empty outputs for the snapshot fast path, which skips torques and energies (no allocation per call).
 _NO_TORQUES = np.empty((0, 3))
 _NO_ENERGIES = np.empty(0)
@@ -147,21 +157,20 @@ def _contacts_pass(s0, nc, x, v, w, partner, ii, jj, shift, hist, last, sel, scr
 
 
 @njit(cache=True)
-def _chunk_forces(c, n_chunks, x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift,
-                  fb_hist, fb_last, sel, selb, scratch, fbuf, tbuf, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
-                  diameter, dt):
-    """Contact forces of chunk c (a fixed 1/n_chunks of each list) into its buffers; returns min r²."""
+def _chunk_forces(c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
+                  fb_shift, fb_hist, fb_last, sel, selb, scratch, fbuf, tbuf, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb,
+                  mu, diameter, dt):
+    """Contact forces of chunk c (the list rows of particles row_split[c]:row_split[c+1]) into its
+    buffers; returns min r²."""
     d2 = diameter * diameter
     inv_kt = 1.0 / kt if kt > 0.0 else 0.0
-    m = ff_j.shape[0]
-    lo = (m * c) // n_chunks
-    hi = (m * (c + 1)) // n_chunks
+    lo = ff_off[row_split[c]]
+    hi = ff_off[row_split[c + 1]]
     nc = _select(lo, hi, x, x, ff_i, ff_j, ff_shift, sel, d2)
     r1 = _contacts_pass(lo, nc, x, v, w, x, ff_i, ff_j, ff_shift, ff_hist, ff_last, sel, scratch, fbuf, tbuf, False,
                         stamp, kn, kt, inv_kt, dn_ff, dt_ff, mu, diameter, dt)
-    m = fb_j.shape[0]
-    lo = (m * c) // n_chunks
-    hi = (m * (c + 1)) // n_chunks
+    lo = fb_off[row_split[c]]
+    hi = fb_off[row_split[c + 1]]
     nc = _select(lo, hi, x, base, fb_i, fb_j, fb_shift, selb, d2)
     r2 = _contacts_pass(lo, nc, x, v, w, base, fb_i, fb_j, fb_shift, fb_hist, fb_last, selb, scratch, fbuf, tbuf,
                         True, stamp, kn, kt, inv_kt, dn_fb, dt_fb, mu, diameter, dt)
@@ -260,19 +269,58 @@ def _rebuild(x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_
             nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
 
 
+@njit(cache=True)
+def _renumber(order, x, v, w, f, tq, base, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift,
+              fb_hist, fb_last, lx, ly, cutoff, valid_stamp):
+    """Renumber the flowing particles (new ``a`` is old ``order[a]``): permuted copies of the
+    particle arrays (positions wrapped), both lists rebuilt, live histories carried over.
+
+    Returns (x, v, w, f, tq, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
+    fb_j, fb_shift, fb_hist, fb_last) in the new numbering.
+    """
+    n = x.shape[0]
+    x2 = np.empty_like(x)
+    v2 = np.empty_like(v)
+    w2 = np.empty_like(w)
+    f2 = np.empty_like(f)
+    tq2 = np.empty_like(tq)
+    for a in range(n):
+        i = order[a]
+        for c in range(3):
+            x2[a, c] = x[i, c]
+            v2[a, c] = v[i, c]
+            w2[a, c] = w[i, c]
+            f2[a, c] = f[i, c]
+            tq2[a, c] = tq[i, c]
+    wrap_positions_inplace(x2, lx, ly)
+    n_off, n_j, n_shift, nb_off, nb_j, nb_shift = build_neighbour_list(x2, base, lx, ly, cutoff)
+    n_hist = np.empty((n_j.shape[0], 3), dtype=np.float64)
+    n_last = np.empty(n_j.shape[0], dtype=np.int64)
+    transfer_history_renumbered(ff_off, ff_j, ff_shift, ff_hist, ff_last, x, n_off, n_j, n_shift, n_hist, n_last,
+                                x2, order, True, x, x2, lx, ly, valid_stamp)
+    nb_hist = np.empty((nb_j.shape[0], 3), dtype=np.float64)
+    nb_last = np.empty(nb_j.shape[0], dtype=np.int64)
+    transfer_history_renumbered(fb_off, fb_j, fb_shift, fb_hist, fb_last, x, nb_off, nb_j, nb_shift, nb_hist,
+                                nb_last, x2, order, False, base, base, lx, ly, valid_stamp)
+    return (x2, v2, w2, f2, tq2, x2.copy(), n_off, row_index(n_off), n_j, n_shift, n_hist, n_last,
+            nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
+
+
 def _driver(
     n_steps, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
     fb_shift, fb_hist, fb_last, fbuf, tbuf, gx, gy, gz, mass, inertia, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
-    diameter, dt, lx, ly, cutoff, half_skin_sq, min_rsq_allowed,
+    diameter, dt, lx, ly, cutoff, half_skin_sq, min_rsq_allowed, row_split,
 ):
-    """Advance ``n_steps`` steps from step ``step0``. Compiled twice: serial and ``parallel=True``."""
+    """Advance ``n_steps`` steps from step ``step0``. Compiled twice: serial and ``parallel=True``.
+
+    Work chunk c (of ``fbuf.shape[0]``) owns particles ``row_split[c]:row_split[c+1]``: their
+    list rows in the force pass and their integration.
+    """
     n_chunks = fbuf.shape[0]
     n = x.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    pb = np.empty(n_chunks + 1, dtype=np.int64)
-    for c in range(n_chunks + 1):
-        pb[c] = (c * n) // n_chunks
+    pb = row_split
     sel = np.empty(ff_j.shape[0], dtype=np.int64)
     selb = np.empty(fb_j.shape[0], dtype=np.int64)
     scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
@@ -302,8 +350,8 @@ def _driver(
             n_rebuilds += 1
         for c in prange(n_chunks):
             min_rsq[c] = _chunk_forces(
-                c, n_chunks, x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
-                fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
+                c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
+                fb_shift, fb_hist, fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
                 diameter, dt,
             )
         # Stop after this step if an overlap is too large (the forces are then stored).
@@ -536,6 +584,13 @@ class DEMSystem:
         (and differ in the last bits between values).
     overlap_limit : float
         Stop with :class:`SimulationBlowUpError` when an overlap exceeds this many diameters.
+    renumber_interval : int, optional
+        Every this many steps (at step counts that are multiples of it) the particles are
+        renumbered internally by height, so that each thread's fixed chunk of the work is a
+        slab of the flow (two threads then share few cache lines: without it two threads
+        were no faster than one). 0 disables it. Default: ``DEFAULT_RENUMBER_INTERVAL`` (5000)
+        with several threads, 0 with one (so single-thread results do not depend on it).
+        Every public array and :meth:`snapshot` stay in the caller's particle order.
 
     Notes
     -----
@@ -545,7 +600,8 @@ class DEMSystem:
 
     def __init__(self, positions, base_positions, box, gravity, params: ContactParams | None = None,
                  time_step: float | None = None, velocities=None, angular_velocities=None, skin: float = 0.2,
-                 n_threads: int | None = None, overlap_limit: float = DEFAULT_OVERLAP_LIMIT):
+                 n_threads: int | None = None, overlap_limit: float = DEFAULT_OVERLAP_LIMIT,
+                 renumber_interval: int | None = None):
         params = ContactParams() if params is None else params
         if not isinstance(params, ContactParams):
             raise ValueError(f"params must be a ContactParams, got {type(params).__name__}")
@@ -582,6 +638,15 @@ class DEMSystem:
                 f"(NUMBA_NUM_THREADS), got {n_threads!r}"
             )
         self.n_threads = int(n_threads)
+        if renumber_interval is None:
+            renumber_interval = DEFAULT_RENUMBER_INTERVAL if self.n_threads > 1 else 0
+        if (not isinstance(renumber_interval, (int, np.integer)) or isinstance(renumber_interval, bool)
+                or renumber_interval < 0):
+            raise ValueError(f"renumber_interval must be an integer >= 0 (0: never), got {renumber_interval!r}")
+        self.renumber_interval = int(renumber_interval)
+        # internal row k holds the caller's particle self._order[k] (None: identity)
+        self._order = None
+        self._rank = None
         self.cutoff = params.diameter + self.skin
         check_box_for_cutoff(self.box, self.cutoff)
 
@@ -606,6 +671,7 @@ class DEMSystem:
             "fb_hist": np.zeros((fb_j.shape[0], 3)), "fb_last": np.full(fb_j.shape[0], -1, dtype=np.int64),
         }
         self._ref = self._x.copy()
+        self._row_split = self._balanced_row_split()
         worst = self.max_overlap()
         if worst > self.overlap_limit * params.diameter:
             raise ValueError(
@@ -644,6 +710,12 @@ class DEMSystem:
         view.flags.writeable = False
         return view
 
+    def _public(self, a: np.ndarray) -> np.ndarray:
+        """A per-particle internal array in the caller's order, read-only (a view if not renumbered)."""
+        if self._order is None:
+            return self._readonly(a)
+        return self._readonly(a[self._rank])
+
     # ------------------------------------------------------------------ public API
     @property
     def n_particles(self) -> int:
@@ -656,25 +728,25 @@ class DEMSystem:
 
     @property
     def positions(self) -> np.ndarray:
-        """(N, 3) read-only view of the flowing-particle positions (see class notes on wrapping)."""
-        return self._readonly(self._x)
+        """(N, 3) read-only flowing-particle positions (a view unless renumbered; see class notes on wrapping)."""
+        return self._public(self._x)
 
     @property
     def velocities(self) -> np.ndarray:
-        return self._readonly(self._v)
+        return self._public(self._v)
 
     @property
     def angular_velocities(self) -> np.ndarray:
-        return self._readonly(self._w)
+        return self._public(self._w)
 
     @property
     def forces(self) -> np.ndarray:
         """(N, 3) read-only view: total force (contacts + m g) of the last evaluation."""
-        return self._readonly(self._f)
+        return self._public(self._f)
 
     @property
     def torques(self) -> np.ndarray:
-        return self._readonly(self._tq)
+        return self._public(self._tq)
 
     @property
     def base_positions(self) -> np.ndarray:
@@ -693,6 +765,52 @@ class DEMSystem:
             raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
         if n_steps == 0:
             return
+        interval = self.renumber_interval
+        while n_steps > 0:
+            if interval and self.step_count % interval == 0:
+                self._renumber_by_height()
+            k = n_steps if not interval else min(n_steps, interval - self.step_count % interval)
+            self._advance(k)
+            n_steps -= k
+
+    def _renumber_by_height(self) -> None:
+        """Renumber the particles internally in order of height (stable: deterministic)."""
+        order = np.argsort(self._x[:, 2], kind="stable")
+        L = self._lists
+        lx, ly = self.box
+        out = _renumber(order, self._x, self._v, self._w, self._f, self._tq, self._base,
+                        *(L[k] for k in _LIST_KEYS if not k.endswith("_i")), lx, ly, self.cutoff,
+                        self.step_count)
+        self._x, self._v, self._w, self._f, self._tq, self._ref = out[:6]
+        self._lists = dict(zip(_LIST_KEYS, out[6:]))
+        self._row_split = self._balanced_row_split()
+        self._order = order if self._order is None else self._order[order]
+        self._rank = np.empty_like(self._order)
+        self._rank[self._order] = np.arange(self._order.size)
+        self.n_rebuilds += 1
+
+    def _balanced_row_split(self) -> np.ndarray:
+        """Chunk boundaries (n_threads + 1,) in particle index: equal estimated force cost
+        (list entries + CONTACT_COST_IN_LIST_ENTRIES × touching pairs) per chunk."""
+        n, n_chunks = self.n_particles, self.n_threads
+        if n_chunks == 1:
+            return np.array([0, n], dtype=np.int64)
+        cost = np.zeros(n)
+        L = self._lists
+        d2 = self.params.diameter ** 2
+        for kind, partner in (("ff", self._x), ("fb", self._base)):
+            i, j, shift = L[kind + "_i"], L[kind + "_j"], L[kind + "_shift"]
+            sep = self._x[i] - partner[j]
+            sep[:, :2] += shift
+            touching = np.einsum("ij,ij->i", sep, sep) < d2
+            cost += np.bincount(i, weights=1.0 + CONTACT_COST_IN_LIST_ENTRIES * touching, minlength=n)
+        cumulative = np.cumsum(cost)
+        targets = cumulative[-1] * np.arange(1, n_chunks) / n_chunks
+        inner = np.searchsorted(cumulative, targets, side="right")
+        return np.concatenate(([0], np.clip(inner, 0, n), [n])).astype(np.int64)
+
+    def _advance(self, n_steps: int) -> None:
+        """``n_steps`` steps of the numba driver (no renumbering)."""
         L = self._lists
         gx, gy, gz = self.gravity
         lx, ly = self.box
@@ -700,7 +818,7 @@ class DEMSystem:
         min_rsq_allowed = (p.diameter * (1.0 - self.overlap_limit)) ** 2
         args = (int(n_steps), int(self.step_count), self._x, self._v, self._w, self._f, self._tq, self._base, self._ref,
                 *(L[k] for k in _LIST_KEYS), self._fbuf, self._tbuf, gx, gy, gz, p.mass, p.moment_of_inertia,
-                *self._law(), lx, ly, self.cutoff, (0.5 * self.skin) ** 2, min_rsq_allowed)
+                *self._law(), lx, ly, self.cutoff, (0.5 * self.skin) ** 2, min_rsq_allowed, self._row_split)
         if self.n_threads == 1:
             out = _run_serial(*args)
         else:
@@ -750,10 +868,15 @@ class DEMSystem:
         evaluated with the half-step velocities (velocity Verlet, as LAMMPS).
         """
         ci, cj, cb, force, branch, point, _, _ = self._contact_table()
+        x, v, w = self._x, self._v, self._w
+        if self._order is not None:  # back to the caller's numbering
+            ci = self._order[ci]
+            cj = np.where(cb, cj, self._order[cj])
+            x, v, w = x[self._rank], v[self._rank], w[self._rank]
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
         return Snapshot(
-            time=self.time, positions=wrap(self._x, self.box), velocities=self._v.copy(),
-            angular_velocities=self._w.copy(), contacts=contacts, box=self.box, mass=self.params.mass,
+            time=self.time, positions=wrap(x, self.box), velocities=v.copy(),
+            angular_velocities=w.copy(), contacts=contacts, box=self.box, mass=self.params.mass,
             diameter=self.params.diameter,
         )
 
@@ -764,7 +887,9 @@ class DEMSystem:
         Same contacts and forces as :meth:`snapshot`, but every array is a read-only *view*
         of state or of contact buffers reused by the next call (valid only until the system
         advances or this is called again), positions are not wrapped in x, y, and nothing
-        is allocated once the buffers are large enough.
+        is allocated once the buffers are large enough. Particles are in the internal
+        numbering (a permutation of the caller's when renumbered): fine for accumulators
+        whose result does not depend on particle identity, such as coarse graining.
         """
         pairs = self._pair_arrays()
         rows = pairs[1].shape[0] + pairs[6].shape[0]
@@ -807,7 +932,11 @@ class DEMSystem:
         }
 
     def get_state(self) -> dict[str, np.ndarray]:
-        """Everything needed to continue bit-identically (copies)."""
+        """Everything needed to continue bit-identically (copies).
+
+        Per-particle arrays are in the internal numbering; if the particles were renumbered
+        (``renumber_interval``), ``particle_order[k]`` is the caller's index of row k.
+        """
         state = {
             "positions": self._x.copy(), "velocities": self._v.copy(), "angular_velocities": self._w.copy(),
             "forces": self._f.copy(), "torques": self._tq.copy(), "reference_positions": self._ref.copy(),
@@ -818,6 +947,9 @@ class DEMSystem:
         }
         for k in _LIST_KEYS:
             state["list_" + k] = self._lists[k].copy()
+        if self._order is not None:
+            state["particle_order"] = self._order.copy()
+        state["row_split"] = self._row_split.copy()
         return state
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
@@ -842,6 +974,22 @@ class DEMSystem:
                 lists[f"{kind}_{k}"].shape[0] != m for k in ("i", "shift", "hist", "last")
             ):
                 raise ValueError(f"state neighbour list {kind!r} is inconsistent (offsets, rows, partners differ)")
+        order = None
+        if "particle_order" in state:
+            order = np.array(state["particle_order"], dtype=np.int64).reshape(-1)
+            if order.shape != (n,) or not np.array_equal(np.sort(order), np.arange(n)):
+                raise ValueError(f"state['particle_order'] must be a permutation of 0..{n - 1}")
+        split = None
+        if "row_split" in state and np.size(state["row_split"]) == self.n_threads + 1:
+            split = np.array(state["row_split"], dtype=np.int64).reshape(-1)
+            if split[0] != 0 or split[-1] != n or np.any(np.diff(split) < 0):
+                raise ValueError(f"state['row_split'] must be non-decreasing chunk bounds from 0 to {n}, "
+                                 f"got {split.tolist()}")
+        self._order = order
+        self._rank = None
+        if order is not None:
+            self._rank = np.empty_like(order)
+            self._rank[order] = np.arange(n)
         self._x[:] = state["positions"]
         self._v[:] = state["velocities"]
         self._w[:] = state["angular_velocities"]
@@ -849,6 +997,9 @@ class DEMSystem:
         self._tq[:] = state["torques"]
         self._ref[:] = state["reference_positions"]
         self._lists = lists
+        # chunk bounds of the saved run; recomputed for a state of another thread count (or
+        # one saved before chunks were balanced)
+        self._row_split = split if split is not None else self._balanced_row_split()
         self._fbuf[:] = 0.0
         self._tbuf[:] = 0.0
         self.step_count = int(state["step_count"])

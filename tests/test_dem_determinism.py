@@ -27,15 +27,24 @@ def _dense_gas(seed, n=40, box=(4.0, 3.5)):
 
 
 def _history_by_pair(state, n):
-    """Tangential histories of the pairs that touched at the last force evaluation."""
+    """Tangential histories of the pairs that touched at the last force evaluation, keyed by
+    the caller's particle indices (i < j for flow pairs, as in the naive reference): lists are
+    in the internal numbering (``particle_order``), and ξ_ji = −ξ_ij."""
     out = {}
     step = int(state["step_count"])
+    order = state.get("particle_order", np.arange(n))
     for key, is_base in (("ff", False), ("fb", True)):
         off, jj, hist, last = (state[f"list_{key}_{k}"] for k in ("off", "j", "hist", "last"))
-        for i in range(n):
-            for p in range(off[i], off[i + 1]):
-                if last[p] == step:
-                    out[(i, int(jj[p]), is_base)] = hist[p]
+        for a in range(n):
+            for p in range(off[a], off[a + 1]):
+                if last[p] != step:
+                    continue
+                i, j, xi = int(order[a]), int(jj[p]), hist[p]
+                if not is_base:
+                    j = int(order[j])
+                    if j < i:
+                        i, j, xi = j, i, -xi
+                out[(i, j, is_base)] = xi
     return out
 
 
@@ -98,6 +107,57 @@ def test_split_run_equals_unbroken_run(n_threads):
     assert second.time == whole.time and second.step_count == 1700
 
 
+def test_renumbering_preserves_dynamics():
+    """Renumbering by height (live contacts, histories carried over, pairs changing rows)
+    changes nothing but the order of floating-point sums; public arrays and snapshots stay
+    in the caller's order."""
+    x, xb, box, v, w = _dense_gas(0)
+    kw = dict(velocities=v, angular_velocities=w, n_threads=1)
+    plain = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), renumber_interval=0, **kw)
+    renumbered = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), renumber_interval=0, **kw)
+    plain.run(25)
+    renumbered.run(10)
+    # switched on mid-run: the first renumbering permutes the caller's (random) order while
+    # many contacts are live, so pairs change rows and their histories change sign
+    renumbered.renumber_interval = 5
+    renumbered.run(15)
+    state = renumbered.get_state()
+    assert "particle_order" in state and not np.array_equal(state["particle_order"], np.arange(len(x)))
+    for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+        np.testing.assert_allclose(getattr(renumbered, name), getattr(plain, name), rtol=1e-7, atol=1e-9,
+                                   err_msg=name)
+    a, b = _history_by_pair(plain.get_state(), len(x)), _history_by_pair(state, len(x))
+    assert set(a) == set(b) and len(a) >= 5
+    for key in a:
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-6, atol=1e-12, err_msg=str(key))
+    snaps = [s.snapshot() for s in (plain, renumbered)]
+    keyed = []
+    for snap in snaps:
+        c = snap.contacts
+        keyed.append({(int(i), int(j), bool(base)) if base or i < j else (int(j), int(i), False):
+                      (f if base or i < j else -f) for i, j, base, f in zip(c.i, c.j, c.is_base, c.force)})
+    assert set(keyed[0]) == set(keyed[1])
+    for key, f in keyed[0].items():
+        np.testing.assert_allclose(keyed[1][key], f, rtol=1e-6, atol=1e-8, err_msg=str(key))
+    np.testing.assert_allclose(snaps[1].positions, snaps[0].positions, atol=1e-9)
+
+
+def test_split_run_with_renumbering_equals_unbroken_run():
+    x, xb, box, v, w = _dense_gas(5)
+    kw = dict(velocities=v * 10, angular_velocities=w, n_threads=THREADS[-1], renumber_interval=7)
+    whole = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), **kw)
+    whole.run(300)
+    first = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), **kw)
+    first.run(101)  # not a multiple of the interval
+    second = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), **kw)
+    second.set_state(first.get_state())
+    second.run(199)
+    a, b = whole.get_state(), second.get_state()
+    assert set(a) == set(b) and "particle_order" in a
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
 def test_blow_up_guard_names_the_time_step():
     x, xb, box, v, w = _dense_gas(3)
     p = ContactParams()
@@ -123,6 +183,8 @@ def test_blow_up_guard_names_the_time_step():
         (dict(velocities=np.zeros((2, 3))), "velocities"),
         (dict(skin=0.0), "skin"),
         (dict(n_threads=0), "n_threads"),
+        (dict(renumber_interval=-1), "renumber_interval"),
+        (dict(renumber_interval=2.5), "renumber_interval"),
         (dict(params={"normal_stiffness": 1.0}), "ContactParams"),
         (dict(positions=np.array([[1.0, 1.0, 1.0], [1.5, 1.0, 1.0]])), "initial configuration has an overlap"),
     ],
@@ -144,6 +206,10 @@ def test_run_and_set_state_reject_invalid_input():
     state = s.get_state()
     state["positions"] = np.zeros((2, 3))
     with pytest.raises(ValueError, match="shape"):
+        s.set_state(state)
+    state = s.get_state()
+    state["particle_order"] = np.array([3])
+    with pytest.raises(ValueError, match="particle_order"):
         s.set_state(state)
 
 

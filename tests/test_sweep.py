@@ -105,3 +105,28 @@ def test_cli_rejects_particle_numbers_without_inclinations(capsys):
 
     assert main(["dem", "--sweep-n-flow", "600", "--no-progress"]) == 2
     assert "--sweep-n-flow needs --sweep-theta-deg" in capsys.readouterr().err
+
+
+def test_cli_rejects_reference_runs_without_reference(capsys):
+    from solver.cli import main
+
+    assert main(["dem", "--reference-runs", "reference_theta28", "--no-progress"]) == 2
+    assert "--reference-runs needs --reference" in capsys.readouterr().err
+
+
+def test_reference_run_selection():
+    from dem_reference.reference import reference_runs, select_runs
+
+    everything = reference_runs()
+    names = [run.name for run in everything]
+    assert len(set(names)) == len(names)
+    assert select_runs(None) == everything
+    picked = select_runs([names[-1], names[0]])
+    assert [run.name for run in picked] == [names[0], names[-1]]  # dataset order
+    with pytest.raises(ValueError, match="unknown reference run.*reference_theta99.*the reference runs are"):
+        select_runs(["reference_theta99"])
+    with pytest.raises(ValueError, match="no run names"):
+        select_runs([])
+    # every run is a single-thread run with the dataset's seed: that is what makes the
+    # shipped files reproducible bit for bit
+    assert all(run.params.n_threads == 1 and run.params.seed == 2013 for run in everything)

@@ -320,24 +320,33 @@ def main(argv=None) -> int:
         print("mpirun is missing: LAMMPS on 1 rank only.")
     print(_load())
     print(f"{'N':>5} {'box':>7} {'M/N':>5} {'Z':>5} {'steps':>6} | {'ours 1T':>8} {'ours 2T':>8} | {'lmp 1R':>8} {'lmp 2R':>8} "
-          f"| 1T/1R  2T/1R  2T/2R   [M particle-steps/s, median of {args.repeats}]")
+          f"| 1T/1R  2T/1R  2T/2R   [M particle-steps/s, median of {args.repeats} interleaved rounds; "
+          "ratios: median of the per-round ratios]")
     for n in args.cases:
         state = developed_configuration(n, args.develop, n_threads=1)
         cpp, coordination = contacts_per_particle(state)
         steps = max(200, int(args.particle_steps / n))
-        rate = {}
-        for threads in (1, 2):
-            rate[f"ours{threads}"] = n * steps / statistics.median(time_ours(state, steps, threads, args.repeats)) / 1e6
-        for ranks in (1, 2):
-            t = None
-            if n <= args.no_lammps_above:
-                with tempfile.TemporaryDirectory() as tmp:
-                    t = time_lammps(state, steps, ranks, args.repeats, Path(tmp))
-            rate[f"lmp{ranks}"] = math.nan if t is None else n * steps / statistics.median(t) / 1e6
+        # Rounds interleave the four configurations, so that a slow phase of the shared
+        # machine hits all of them; ratios are medians of the per-round ratios.
+        rounds = {key: [] for key in ("ours1", "ours2", "lmp1", "lmp2")}
+        for _ in range(args.repeats):
+            for threads in (1, 2):
+                rounds[f"ours{threads}"].append(n * steps / time_ours(state, steps, threads, 1)[0] / 1e6)
+            for ranks in (1, 2):
+                t = None
+                if n <= args.no_lammps_above:
+                    with tempfile.TemporaryDirectory() as tmp:
+                        t = time_lammps(state, steps, ranks, 1, Path(tmp))
+                rounds[f"lmp{ranks}"].append(math.nan if t is None else n * steps / t[0] / 1e6)
+        rate = {key: statistics.median(values) for key, values in rounds.items()}
+
+        def ratio(a, b):
+            return statistics.median(x / y for x, y in zip(rounds[a], rounds[b]))
+
         box = CASES[n]
         print(f"{n:>5} {box[0]:g}x{box[1]:g}".ljust(13) + f" {cpp:5.2f} {coordination:5.2f} {steps:>6} | {rate['ours1']:8.2f} "
-              f"{rate['ours2']:8.2f} | {rate['lmp1']:8.2f} {rate['lmp2']:8.2f} | {rate['ours1'] / rate['lmp1']:5.2f} "
-              f"{rate['ours2'] / rate['lmp1']:5.2f} {rate['ours2'] / rate['lmp2']:5.2f}", flush=True)
+              f"{rate['ours2']:8.2f} | {rate['lmp1']:8.2f} {rate['lmp2']:8.2f} | {ratio('ours1', 'lmp1'):5.2f} "
+              f"{ratio('ours2', 'lmp1'):5.2f} {ratio('ours2', 'lmp2'):5.2f}", flush=True)
     print(_load())
     return 0
 

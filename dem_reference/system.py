@@ -6,13 +6,23 @@ neighbour lists (flow–flow, flow–base; :mod:`dem_reference.partition`) in tw
 work chunk: a branch-free pass over the chunk's list entries that selects the touching
 pairs, then a pass over those contacts only, in blocks of 128: gather the pair data, run the
 SIMD-vectorised contact law (:func:`dem_reference.contact.contact_block`), scatter forces,
-torques and histories. Chunk ``c`` of ``n_threads`` owns a fixed 1/n_threads of each list
-and its own force/torque buffer; the buffers are summed in chunk order, so results are
-bit-for-bit deterministic for a given thread count (they differ in the last bits between
-thread counts). With one thread a non-parallel build of the same driver is used, so no
-parallel region is entered. With several threads there are two parallel regions per step
-(forces; then force reduction + second half kick + next first half kick + drift), the second
-only for N >= 1500.
+torques and histories. Chunk ``c`` of ``n_threads`` owns a contiguous range of particles
+(their list rows and their integration) and its own force/torque buffer; the buffers are
+summed in chunk order, so results are bit-for-bit deterministic for a given thread count
+(they differ in the last bits between thread counts). With one thread a non-parallel build
+of the same driver is used, so no parallel region is entered. With several threads there
+are two parallel regions per step (forces; then force reduction + second half kick + next
+first half kick + drift), the second only for N >= 1500.
+
+With several threads the particles are also renumbered by height every
+``renumber_interval`` steps (default 5000, at step counts that are multiples of it, so a run
+split by a checkpoint renumbers at the same steps as the unbroken run), and the chunk bounds
+are set to equal estimated force cost (list entries + 10 × touching pairs). A chunk is then
+a horizontal slab whose contact partners are mostly its own particles. In the caller's
+(random) order each thread read, every step, positions and velocities that the other core
+had just written, and two threads ran no faster than one (measured, docs/performance.md).
+The renumbering is internal: public arrays and :meth:`DEMSystem.snapshot` use the caller's
+order; with one thread it is off by default, so single-thread results do not depend on it.
 
 Tangential histories are keyed to the list entries and carry the step of the last force
 evaluation in which the pair touched; a history is alive only if that step is the previous

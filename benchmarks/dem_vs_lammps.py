@@ -347,6 +347,8 @@ def main(argv=None) -> int:
         print(f"{n:>5} {box[0]:g}x{box[1]:g}".ljust(13) + f" {cpp:5.2f} {coordination:5.2f} {steps:>6} | {rate['ours1']:8.2f} "
               f"{rate['ours2']:8.2f} | {rate['lmp1']:8.2f} {rate['lmp2']:8.2f} | {ratio('ours1', 'lmp1'):5.2f} "
               f"{ratio('ours2', 'lmp1'):5.2f} {ratio('ours2', 'lmp2'):5.2f}", flush=True)
+        print("      rounds: " + "; ".join(f"{key} " + " ".join(f"{v:.1f}" for v in values)
+                                       for key, values in rounds.items()), flush=True)
     print(_load())
     return 0
 

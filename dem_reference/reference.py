@@ -9,23 +9,28 @@ profile files (``rheology.profiles`` schema) in ``dem_reference/data/reference/`
 per run, so the regenerated numbers equal the shipped ones (only the ``created`` and
 wall-time attributes differ).
 
-Choice of the runs (details and measurements in ``docs/validation.md``): a 10 × 5 box,
-N = 600 flowing particles (h ≈ 11.5 d, the size of the paper's N = 2000 runs in its 20 × 10
-box) at 26°, 26.5°, 27.5° and 28°, and N = 1200 (h ≈ 22 d) at 24°; bulk I = 0.13–0.39. By
-Eq 2 (θ1_stop = 17.6°, θ2_stop = 32.3°, A = 3.84) θ_stop ≈ 21.8° at h = 10.8 and ≈ 20.0° at
-h = 22, and flows accelerate above θ_acc ≈ 29°. These are the runs that reached a steady
-state within the budget: thin runs at 23°–25° and at 27°, and the tall run at 25°, were still
-slowing down over their averaging windows (relative drift of the mean velocity −2% to −30%,
-significant at 2σ) and were left out. The compute budget (≤ 30 min of wall time on 2 shared
-cores, two runs in parallel with one numba thread each) sets the rest:
+Choice of the runs (details and measurements in ``docs/validation.md``), all in a 10 × 5 box:
+N = 2000 flowing particles (h ≈ 37 d) at 21°, 22° and 23°; N = 1200 (h ≈ 22 d) at 24°;
+N = 600 (h ≈ 11.5 d, the size of the paper's N = 2000 runs in its 20 × 10 box) at 26°,
+26.5°, 27.5° and 28°. By Eq 2 (θ1_stop = 17.6°, θ2_stop = 32.3°, A = 3.84) θ_stop ≈ 21.8°
+at h = 10.8, ≈ 20.0° at h = 22 and ≈ 19.1° at h = 36, and flows accelerate above
+θ_acc ≈ 29°: the dataset spans 21°–28°, each inclination at a height that flows steadily
+there. These are the runs that reached a steady state within the budget: thin runs at
+23°–25° and at 27° and the N = 1200 run at 25° were still slowing down over their averaging
+windows (relative drift of the mean velocity −2% to −30%, significant at 2σ), and N = 2000
+at 25° was still accelerating at t = 425 (mean velocity 8.7 → 10.8): all were left out. The
+deep runs at 21°–23° wait longer (``DEEP_STEADY_WINDOW`` = 300, ``DEEP_MAX_TIME`` = 1500);
+at 21° the flow slowed down to t ≈ 350 and then recovered, and the detector found it steady
+from t = 508. The compute budget (two runs in parallel with one numba thread each on the
+2-core machine) sets the rest:
 
 - the start is the seeded random insertion with a Bagnold-shaped down-slope velocity whose
   depth average is the flow rule ū = β √(g h cos θ) h/h_stop(θ), with h_stop from Eq 2 and
   β = 0.15 (trial runs gave 0.15–0.16): it only shortens the transient;
 - the run's steady-state detector (``dem_reference.chute``, defaults: relative drifts of
   kinetic energy and mean velocity below max(5%, 2 standard errors), the errors corrected
-  for autocorrelation) looks at a ``STEADY_WINDOW`` = 200 time-unit window (250 for the tall
-  run), so every run flows at least that long before averaging (in this box E fluctuates by ~10% rms with a
+  for autocorrelation) looks at a ``STEADY_WINDOW`` = 200 time-unit window (250 for the
+  N = 1200 run, 300 for the N = 2000 runs), so every run flows at least that long before averaging (in this box E fluctuates by ~10% rms with a
   correlation time of ~16 time units, and shorter windows accepted flows that were still
   slowing down);
 - the averaging window is ``AVERAGING_TIME`` = 150 time units with a snapshot every
@@ -94,7 +99,7 @@ TALL_STEADY_WINDOW = 250.0
 TALL_MAX_TIME = 900.0
 #: Deep runs near the stopping angle (h ≈ 36 d, θ_stop(36) ≈ 19.1°): slower, longer transients.
 DEEP_N_FLOW = 2000
-DEEP_THETAS_DEG = (21.0, 22.0, 23.0, 25.0)
+DEEP_THETAS_DEG = (21.0, 22.0, 23.0)
 DEEP_STEADY_WINDOW = 300.0
 DEEP_MAX_TIME = 1500.0
 #: Eq 2 of the paper.

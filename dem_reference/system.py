@@ -17,7 +17,7 @@ first half kick + drift), the second only for N >= 1500.
 With several threads the particles are also renumbered by height every
 ``renumber_interval`` steps (default 5000, at step counts that are multiples of it, so a run
 split by a checkpoint renumbers at the same steps as the unbroken run), and the chunk bounds
-are set to equal estimated force cost (list entries + 10 × touching pairs). A chunk is then
+are set to equal estimated force cost (list entries + 5 × touching pairs). A chunk is then
 a horizontal slab whose contact partners are mostly its own particles. In the caller's
 (random) order each thread read, every step, positions and velocities that the other core
 had just written, and two threads ran no faster than one (measured, docs/performance.md).
@@ -66,9 +66,10 @@ PARALLEL_FINISH_MIN_PARTICLES = 1500
 # ``DEMSystem``, ``renumber_interval``): each thread's chunk is then a slab of the flow whose
 # partners are mostly its own, instead of cache lines that the other core writes every step.
 DEFAULT_RENUMBER_INTERVAL = 5000
-# Cost of a touching pair relative to a listed, non-touching one (selection pass only), used
-# to split the particles into work chunks of equal cost (~31 ns against ~3 ns here).
-CONTACT_COST_IN_LIST_ENTRIES = 10.0
+# Cost of a touching pair relative to a list entry (every entry passes the selection), used
+# to split the particles into work chunks of equal cost; measured: the two chunks of the
+# developed N = 2000 and 6000 benchmark chutes take equal times (±3 %) for 5 (±15 % for 10).
+CONTACT_COST_IN_LIST_ENTRIES = 5.0
 # Empty outputs for the snapshot fast path, which skips torques and energies (no allocation per call).
 _NO_TORQUES = np.empty((0, 3))
 _NO_ENERGIES = np.empty(0)
@@ -316,6 +317,34 @@ def _renumber(order, x, v, w, f, tq, base, ff_off, ff_j, ff_shift, ff_hist, ff_l
             nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
 
 
+@njit(cache=True)
+def _largest(a):
+    """max of a small array; a call, not ``a.max()``, which the parallel build of the driver
+    would turn into a parallel reduction — one more parallel region (~2 µs) per step."""
+    out = a[0]
+    for k in range(1, a.shape[0]):
+        out = max(out, a[k])
+    return out
+
+
+@njit(cache=True)
+def _smallest(a):
+    """min of a small array (serial, see :func:`_largest`)."""
+    out = a[0]
+    for k in range(1, a.shape[0]):
+        out = min(out, a[k])
+    return out
+
+
+@njit(cache=True)
+def _every(a):
+    """all() of a small boolean array (serial, see :func:`_largest`)."""
+    for k in range(a.shape[0]):
+        if not a[k]:
+            return False
+    return True
+
+
 def _driver(
     n_steps, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
     fb_shift, fb_hist, fb_last, fbuf, tbuf, gx, gy, gz, mass, inertia, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
@@ -346,10 +375,10 @@ def _driver(
             dmax[c], ok[c] = half_kick_and_drift(pb[c], pb[c + 1], x, v, w, f, tq, ref, hm, hi_, dt)
     for step in range(n_steps):
         stamp = step0 + step + 1
-        if not ok.all():
+        if not _every(ok):
             status = 2
             break
-        if dmax.max() > half_skin_sq:
+        if _largest(dmax) > half_skin_sq:
             (ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
              fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last) = _rebuild(
                 x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
@@ -365,7 +394,7 @@ def _driver(
                 diameter, dt,
             )
         # Stop after this step if an overlap is too large (the forces are then stored).
-        more = step + 1 < n_steps and min_rsq.min() >= min_rsq_allowed
+        more = step + 1 < n_steps and _smallest(min_rsq) >= min_rsq_allowed
         if n >= PARALLEL_FINISH_MIN_PARTICLES:
             for c in prange(n_chunks):
                 dmax[c], ok[c] = _finish(
@@ -377,9 +406,9 @@ def _driver(
                     pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
                 )
         steps_done = step + 1
-        if min_rsq.min() < min_rsq_allowed:
+        if _smallest(min_rsq) < min_rsq_allowed:
             status = 1
-            worst = diameter - math.sqrt(min_rsq.min())
+            worst = diameter - math.sqrt(_smallest(min_rsq))
             break
     if status == 0 and not ok.all():
         status = 2

@@ -1,0 +1,101 @@
+"""The per-run tables of docs/validation.md, computed from the shipped reference profiles.
+
+For each shipped run (w = 1 profiles; reduced kinetic stress, Eq 34, as in the calibration):
+bulk medians of the objective stress variables beside the paper's anisotropic model at the
+run's bulk I (Eqs 40–44), and the base and surface layers where the local models fail
+(u at the base, I one diameter above the base and below the surface, bulk fraction of the
+depth). Bulk points follow ``rheology.calibration.BulkSelection`` (Sec. V C).
+
+    python benchmarks/validation_tables.py            # the shipped dataset
+    python benchmarks/validation_tables.py FILES...   # other profile files
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from rheology import AnisotropicRheology
+from rheology.calibration import BulkSelection, profile_points, select_bulk
+from rheology.profiles import Profiles
+
+WIDTH = 1.0
+
+
+def run_tables(path) -> tuple[dict, dict]:
+    """(bulk medians, boundary-layer values) of one profile file at w = 1."""
+    profiles = Profiles.read(path)
+    theta_deg = float(profiles.provenance["theta_deg"])
+    profile_set = profiles.width(WIDTH)
+    points = profile_points(profile_set)
+    selection = select_bulk(points, WIDTH, BulkSelection(),
+                            float(profiles.provenance.get("base_height", 0.0)))
+    bulk = selection["bulk"]
+    bulk_I = float(selection["bulk_inertial_number"])
+    paper = AnisotropicRheology()
+
+    def median(name):
+        return float(np.median(points[name][bulk]))
+
+    medians = {
+        "theta_deg": theta_deg, "n_flow": int(profiles.provenance["n_flow"]), "bulk_I": bulk_I,
+        "mu": median("friction"), "tan_theta": math.tan(math.radians(theta_deg)),
+        "sigma_zz_over_p": median("pressure_ratio"),
+        "lag_deg": median("lag_angle_deg"), "lag_deg_paper": math.degrees(float(paper.lag_angle(bulk_I))),
+        "lambda12": median("eigenvalue_ratio"), "lambda12_paper": float(paper.eigenvalue_ratio(bulk_I)),
+        "sd": median("deviatoric_ratio"), "sd_paper": float(paper.deviatoric_ratio(bulk_I)),
+        "K": median("K"), "K_paper": float(paper.stress_ratio_xx(bulk_I)),
+        "K_y": median("K_y"), "K_y_paper": float(paper.stress_ratio_yy(bulk_I)),
+        "nu": median("volume_fraction"),
+    }
+    z = points["z"]
+    z_surface = float(selection["surface_height"])
+    velocity = np.asarray(profile_set["velocity"])[:, 0]
+    inertial = points["inertial_number"]
+    z_bulk = z[bulk]
+    boundary = {
+        "u_base": float(np.interp(0.0, z, velocity)),
+        "I_base": float(np.interp(1.0, z, inertial)),
+        "bulk_I": bulk_I,
+        "I_surface": float(np.interp(z_surface - 1.0, z, inertial)),
+        "z_surface": z_surface,
+        "bulk_range": (float(z_bulk.min()), float(z_bulk.max())),
+        "bulk_fraction": float((z_bulk.max() - z_bulk.min()) / z_surface),
+    }
+    return medians, boundary
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("files", nargs="*", help="profile files (default: the shipped dataset)")
+    args = parser.parse_args(argv)
+    files = args.files
+    if not files:
+        from dem_reference.reference import reference_files
+
+        files = reference_files()
+    rows = [run_tables(f) for f in files]
+    print("| run | bulk I | μ = −σxz/σzz (tan θ) | σzz/p | Δφ [deg] (paper) | Λ12 (paper) | "
+          "s_D* (paper) | K (paper) | K_y (paper) | ν |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for m, _ in rows:
+        print(f"| {m['theta_deg']:g}°, N = {m['n_flow']} | {m['bulk_I']:.3f} | {m['mu']:.4f} ({m['tan_theta']:.4f}) | "
+              f"{m['sigma_zz_over_p']:.3f} | {m['lag_deg']:.2f} ({m['lag_deg_paper']:.2f}) | "
+              f"{m['lambda12']:.3f} ({m['lambda12_paper']:.3f}) | {m['sd']:.3f} ({m['sd_paper']:.3f}) | "
+              f"{m['K']:.3f} ({m['K_paper']:.3f}) | {m['K_y']:.3f} ({m['K_y_paper']:.3f}) | {m['nu']:.3f} |")
+    print()
+    print("| run | z_s | u(z = 0) | I(z = 1) | bulk I | I(z_s − 1) | bulk z range | bulk / depth |")
+    print("|---|---|---|---|---|---|---|---|")
+    for m, b in rows:
+        lo, hi = b["bulk_range"]
+        print(f"| {m['theta_deg']:g}°, N = {m['n_flow']} | {b['z_surface']:.1f} | {b['u_base']:.3f} | "
+              f"{b['I_base']:.3f} | {b['bulk_I']:.3f} | {b['I_surface']:.3f} | {lo:.1f}–{hi:.1f} | "
+              f"{b['bulk_fraction']:.0%} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

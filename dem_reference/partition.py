@@ -277,27 +277,10 @@ def transfer_history(
     ``partner_old``/``partner_new`` are the partner positions (flow array or base array).
     Entries without a match get zero history and ``last = -1`` (never touched).
     """
-    n = new_off.shape[0] - 1
-    for i in range(n):
-        for p in range(new_off[i], new_off[i + 1]):
-            new_hist[p, 0] = 0.0
-            new_hist[p, 1] = 0.0
-            new_hist[p, 2] = 0.0
-            new_last[p] = -1
-            j = new_j[p]
-            sx = x_new[i, 0] - partner_new[j, 0] + new_shift[p, 0]
-            sy = x_new[i, 1] - partner_new[j, 1] + new_shift[p, 1]
-            for q in range(old_off[i], old_off[i + 1]):
-                if old_j[q] != j or old_last[q] != valid_stamp:
-                    continue
-                ox = x_old[i, 0] - partner_old[j, 0] + old_shift[q, 0]
-                oy = x_old[i, 1] - partner_old[j, 1] + old_shift[q, 1]
-                if abs(ox - sx) < 0.5 * lx and abs(oy - sy) < 0.5 * ly:
-                    new_hist[p, 0] = old_hist[q, 0]
-                    new_hist[p, 1] = old_hist[q, 1]
-                    new_hist[p, 2] = old_hist[q, 2]
-                    new_last[p] = old_last[q]
-                    break
+    identity = np.arange(new_off.shape[0] - 1)
+    transfer_history_renumbered(old_off, old_j, old_shift, old_hist, old_last, x_old, new_off, new_j, new_shift,
+                                new_hist, new_last, x_new, identity, False, partner_old, partner_new, lx, ly,
+                                valid_stamp)
 
 
 @njit(cache=True)
@@ -305,7 +288,8 @@ def transfer_history_renumbered(
     old_off, old_j, old_shift, old_hist, old_last, x_old, new_off, new_j, new_shift, new_hist, new_last,
     x_new, order, flow_partners, partner_old, partner_new, lx, ly, valid_stamp,
 ):
-    """:func:`transfer_history` across a renumbering of the flowing particles.
+    """Carry tangential history of touching pairs from the old list into the new one, across a
+    renumbering of the flowing particles (:func:`transfer_history` is the case without).
 
     New particle ``a`` is old particle ``order[a]``. For flow-flow lists
     (``flow_partners``) partners are renumbered too, and a half-list pair may change rows:

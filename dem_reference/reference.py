@@ -30,9 +30,9 @@ from t = 508. The compute budget (two runs in parallel with one numba thread eac
 - the run's steady-state detector (``dem_reference.chute``, defaults: relative drifts of
   kinetic energy and mean velocity below max(5%, 2 standard errors), the errors corrected
   for autocorrelation) looks at a ``STEADY_WINDOW`` = 200 time-unit window (250 for the
-  N = 1200 run, 300 for the N = 2000 runs), so every run flows at least that long before averaging (in this box E fluctuates by ~10% rms with a
-  correlation time of ~16 time units, and shorter windows accepted flows that were still
-  slowing down);
+  N = 1200 run, 300 for the N = 2000 runs), so every run flows at least that long before
+  averaging (in this box E fluctuates by ~10% rms with a correlation time of ~16 time units,
+  and shorter windows accepted flows that were still slowing down);
 - the averaging window is ``AVERAGING_TIME`` = 150 time units with a snapshot every
   ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
   which the noise of the profiles reflects; stationarity over the window is also recorded

@@ -60,7 +60,7 @@ DEFAULT_OVERLAP_LIMIT = 0.1
 # With n_threads=None, systems smaller than this run on one thread.
 AUTO_PARALLEL_MIN_PARTICLES = 1500
 # With several threads, the O(N) reduce/kick/drift loop runs in its own parallel region only
-# from this size on (a numba parallel region costs ~5 µs here, the loop ~7 ns per particle).
+# from this size on (a parallel region costs ~1.5-3 µs here, the loop ~7 ns per particle).
 PARALLEL_FINISH_MIN_PARTICLES = 1500
 # With several threads, particles are renumbered by height every this many steps (see
 # ``DEMSystem``, ``renumber_interval``): each thread's chunk is then a slab of the flow whose
@@ -359,7 +359,6 @@ def _driver(
     n = x.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    pb = row_split
     sel = np.empty(ff_j.shape[0], dtype=np.int64)
     selb = np.empty(fb_j.shape[0], dtype=np.int64)
     scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
@@ -372,7 +371,7 @@ def _driver(
     min_rsq = np.full(n_chunks, np.inf)
     if n_steps > 0:
         for c in prange(n_chunks):
-            dmax[c], ok[c] = half_kick_and_drift(pb[c], pb[c + 1], x, v, w, f, tq, ref, hm, hi_, dt)
+            dmax[c], ok[c] = half_kick_and_drift(row_split[c], row_split[c + 1], x, v, w, f, tq, ref, hm, hi_, dt)
     for step in range(n_steps):
         stamp = step0 + step + 1
         if not _every(ok):
@@ -390,27 +389,27 @@ def _driver(
         for c in prange(n_chunks):
             min_rsq[c] = _chunk_forces(
                 c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
-                fb_shift, fb_hist, fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
-                diameter, dt,
+                fb_shift, fb_hist, fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff,
+                dn_fb, dt_fb, mu, diameter, dt,
             )
         # Stop after this step if an overlap is too large (the forces are then stored).
         more = step + 1 < n_steps and _smallest(min_rsq) >= min_rsq_allowed
         if n >= PARALLEL_FINISH_MIN_PARTICLES:
             for c in prange(n_chunks):
                 dmax[c], ok[c] = _finish(
-                    pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+                    row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
                 )
         else:  # a parallel region costs more than this O(N) loop for small N
             for c in range(n_chunks):
                 dmax[c], ok[c] = _finish(
-                    pb[c], pb[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+                    row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
                 )
         steps_done = step + 1
         if _smallest(min_rsq) < min_rsq_allowed:
             status = 1
             worst = diameter - math.sqrt(_smallest(min_rsq))
             break
-    if status == 0 and not ok.all():
+    if status == 0 and not _every(ok):
         status = 2
     return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
             fb_j, fb_shift, fb_hist, fb_last)
@@ -666,8 +665,8 @@ class DEMSystem:
             raise ValueError(f"overlap_limit must be in (0, 1) diameters, got {overlap_limit!r}")
         self.overlap_limit = float(overlap_limit)
         if n_threads is None:
-            # Below ~1500 particles a step takes tens of microseconds and the start-up of
-            # two parallel regions per step eats the gain of a second thread.
+            # Below ~1500 particles a second thread does not pay: measured on the developed
+            # N = 600 chute (10 x 5), 2 threads 15.8 M particle-steps/s against 18 M on one.
             n_threads = 1 if n < AUTO_PARALLEL_MIN_PARTICLES else numba.get_num_threads()
         if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or not (
             1 <= n_threads <= numba.config.NUMBA_NUM_THREADS

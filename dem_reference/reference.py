@@ -39,13 +39,13 @@ from t = 508. The compute budget (two runs in parallel with one numba thread eac
   from block averages of the mean velocity (first half vs second half, provenance attributes
   ``stationarity_*``).
 
-Measured: ``chute dem --reference --workers 2`` regenerates the five files from scratch in
-6 min 43 s – 7 min 09 s of wall time on an idle 2-core machine, bitwise identical to the
-shipped ones (docs/validation.md).
+Measured: ``chute dem --reference --workers 2`` regenerates the eight files from scratch in
+25 min 40 s of wall time on the 2-core machine, bitwise identical to the shipped ones
+(docs/validation.md).
 
 Shipped files keep the fields the calibration and the comparison use plus the contact and
 kinetic stress, traction, granular temperature and coordination number
-(:data:`REFERENCE_FIELDS`, 270–440 kB per file); the fabric, the reduced kinetic stress (Eq 34:
+(:data:`REFERENCE_FIELDS`, 290–670 kB per file); the fabric, the reduced kinetic stress (Eq 34:
 already inside ``stress``), the objective descriptors and the raw moments are dropped — they
 are in the full-size profiles that ``chute dem --reference`` leaves in its work directory,
 and the descriptors are recomputed from the tensors by ``rheology.tensors.decompose``.
@@ -266,7 +266,7 @@ def reference_files(directory: str | os.PathLike | None = None) -> list[Path]:
     if not files:
         raise FileNotFoundError(
             f"no reference profiles (reference_theta*.h5) in {folder}; regenerate the dataset "
-            "with `chute dem --reference --workers 2` (measured: about 7 min on 2 cores)")
+            "with `chute dem --reference --workers 2` (measured: about 26 min on 2 cores)")
     return files
 
 

@@ -106,14 +106,17 @@ def contacts_per_particle(state: dict) -> tuple[float, float]:
     return (ff + fb) / n, (2 * ff + fb) / n
 
 
-def time_ours(state: dict, steps: int, n_threads: int, repeats: int) -> list[float]:
-    """Wall times of ``repeats`` runs of ``steps`` steps from the developed state."""
+def time_ours(state: dict, steps: int, n_threads: int, repeats: int,
+              renumber_interval: int | None = None) -> list[float]:
+    """Wall times of ``repeats`` runs of ``steps`` steps from the developed state
+    (``renumber_interval``: that of ``DEMSystem``; None its default)."""
     gravity = ChuteParams(theta_deg=THETA_DEG).gravity
     times = []
     for _ in range(repeats + 1):  # the first run only compiles / warms up
         system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]), gravity,
                            time_step=float(state["time_step"]), velocities=state["flow_velocities"],
-                           angular_velocities=state["flow_angular_velocities"], n_threads=n_threads)
+                           angular_velocities=state["flow_angular_velocities"], n_threads=n_threads,
+                           renumber_interval=renumber_interval)
         system.run(1)
         t0 = time.perf_counter()
         system.run(steps)
@@ -293,6 +296,9 @@ def main(argv=None) -> int:
                         help="steps per timed run = this / N (same for every code)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-lammps-above", type=int, default=6000, help="skip LAMMPS for larger N")
+    parser.add_argument("--renumber-interval", type=int, default=None,
+                        help="DEMSystem renumber_interval (0: keep the insertion order; default: "
+                             "the engine's, 5000 steps with two threads)")
     parser.add_argument("--develop-only", action="store_true", help="only build and cache the developed flows")
     parser.add_argument("--breakdown", action="store_true",
                         help="only time the parts of a step (single thread, CPU time, best of 9)")
@@ -331,7 +337,7 @@ def main(argv=None) -> int:
         rounds = {key: [] for key in ("ours1", "ours2", "lmp1", "lmp2")}
         for _ in range(args.repeats):
             for threads in (1, 2):
-                rounds[f"ours{threads}"].append(n * steps / time_ours(state, steps, threads, 1)[0] / 1e6)
+                rounds[f"ours{threads}"].append(n * steps / time_ours(state, steps, threads, 1, args.renumber_interval)[0] / 1e6)
             for ranks in (1, 2):
                 t = None
                 if n <= args.no_lammps_above:

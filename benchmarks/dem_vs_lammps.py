@@ -207,6 +207,54 @@ def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, floa
     }
 
 
+def chunk_times(state: dict, weight: float, repeats: int = 7, calls: int = 300) -> tuple[np.ndarray, list[float]]:
+    """Balance of the two-thread work split: the chunk bounds that ``DEMSystem(n_threads=2)``
+    chooses with contact weight ``weight`` (``CONTACT_COST_IN_LIST_ENTRIES``) on the developed
+    state, and the single-thread CPU time [µs] of each chunk's force pass (best of ``repeats``)."""
+    from numba import njit
+
+    from dem_reference import system as engine
+    from dem_reference.contact import N_SCRATCH_ROWS
+
+    saved = engine.CONTACT_COST_IN_LIST_ENTRIES
+    engine.CONTACT_COST_IN_LIST_ENTRIES = weight
+    try:
+        system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
+                           ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]),
+                           velocities=state["flow_velocities"],
+                           angular_velocities=state["flow_angular_velocities"], n_threads=2)
+        system.run(2)  # renumbered by height, chunk bounds set
+    finally:
+        engine.CONTACT_COST_IN_LIST_ENTRIES = saved
+    L = system._lists
+    lists = [L[k] for k in ("ff_off", "ff_i", "ff_j", "ff_shift", "ff_hist", "ff_last",
+                            "fb_off", "fb_i", "fb_j", "fb_shift", "fb_hist", "fb_last")]
+    n = system.n_particles
+    buffers = (np.empty(len(L["ff_j"]), np.int64), np.empty(len(L["fb_j"]), np.int64),
+               np.empty((N_SCRATCH_ROWS, engine.BLOCK)), np.zeros((n, 3)), np.zeros((n, 3)))
+
+    @njit
+    def forces(k, c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl, sel, selb,
+               scratch, fbuf, tbuf, stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
+        for q in range(k):
+            engine._chunk_forces(c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh,
+                                 fbl, sel, selb, scratch, fbuf, tbuf, stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d,
+                                 dt)
+
+    times = []
+    for c in range(2):
+        args = (c, system._row_split, system._x, system._v, system._w, system._base, *lists, *buffers,
+                system.step_count + 1, *system._law())
+        forces(1, *args)
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.process_time()
+            forces(calls, *args)
+            best = min(best, (time.process_time() - t0) / calls)
+        times.append(best * 1e6)
+    return system._row_split.copy(), times
+
+
 def step_overhead(n_threads: int, steps: int = 20000) -> float:
     """Wall time per step [µs] of a single free particle: the fixed cost of the step loop
     (with 2 threads: the parallel-region start-ups)."""
@@ -318,6 +366,13 @@ def main(argv=None) -> int:
             print(f"{n:>5} {b['entries_per_particle']:9.2f} {b['contacts_per_particle']:5.2f} | "
                   f"{b['select_ns_per_entry']:17.2f} {b['contact_ns_per_contact']:20.1f} "
                   f"{b['finish_ns_per_particle']:20.1f} {b['rebuild_ms']:12.2f}", flush=True)
+        print("two-thread work split: chunk bounds and force-pass CPU time of each chunk, by contact weight")
+        for n in args.cases:
+            state = developed_configuration(n, args.develop, n_threads=1)
+            for weight in (0.0, 5.0, 10.0):
+                split, times = chunk_times(state, weight)
+                print(f"{n:>5} weight {weight:4.1f}: bounds {split.tolist()}, chunks {times[0]:.1f} / "
+                      f"{times[1]:.1f} µs", flush=True)
         return 0
     lmp = shutil.which("lmp")
     if lmp is None:

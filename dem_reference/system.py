@@ -12,7 +12,7 @@ summed in chunk order, so results are bit-for-bit deterministic for a given thre
 (they differ in the last bits between thread counts). With one thread a non-parallel build
 of the same driver is used, so no parallel region is entered. With several threads there
 are two parallel regions per step (forces; then force reduction + second half kick + next
-first half kick + drift), the second only for N >= 1500.
+first half kick + drift).
 
 With several threads the particles are also renumbered by height every
 ``renumber_interval`` steps (default 5000, at step counts that are multiples of it, so a run
@@ -59,9 +59,6 @@ __all__ = ["DEMSystem", "SimulationBlowUpError"]
 DEFAULT_OVERLAP_LIMIT = 0.1
 # With n_threads=None, systems smaller than this run on one thread.
 AUTO_PARALLEL_MIN_PARTICLES = 1500
-# With several threads, the O(N) reduce/kick/drift loop runs in its own parallel region only
-# from this size on (a parallel region costs ~1.5-3 µs here, the loop ~7 ns per particle).
-PARALLEL_FINISH_MIN_PARTICLES = 1500
 # With several threads, particles are renumbered by height every this many steps (see
 # ``DEMSystem``, ``renumber_interval``): each thread's chunk is then a slab of the flow whose
 # partners are mostly its own, instead of cache lines that the other core writes every step.
@@ -356,7 +353,6 @@ def _driver(
     list rows in the force pass and their integration.
     """
     n_chunks = fbuf.shape[0]
-    n = x.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
     sel = np.empty(ff_j.shape[0], dtype=np.int64)
@@ -394,16 +390,13 @@ def _driver(
             )
         # Stop after this step if an overlap is too large (the forces are then stored).
         more = step + 1 < n_steps and _smallest(min_rsq) >= min_rsq_allowed
-        if n >= PARALLEL_FINISH_MIN_PARTICLES:
-            for c in prange(n_chunks):
-                dmax[c], ok[c] = _finish(
-                    row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
-                )
-        else:  # a parallel region costs more than this O(N) loop for small N
-            for c in range(n_chunks):
-                dmax[c], ok[c] = _finish(
-                    row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
-                )
+        # each thread integrates its own particles, even for small N: integrating them on one
+        # thread moved every position and force buffer between the cores each step (N = 600,
+        # 2 threads: 38 µs per step that way, 27 µs this way)
+        for c in prange(n_chunks):
+            dmax[c], ok[c] = _finish(
+                row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+            )
         steps_done = step + 1
         if _smallest(min_rsq) < min_rsq_allowed:
             status = 1
@@ -665,8 +658,9 @@ class DEMSystem:
             raise ValueError(f"overlap_limit must be in (0, 1) diameters, got {overlap_limit!r}")
         self.overlap_limit = float(overlap_limit)
         if n_threads is None:
-            # Below ~1500 particles a second thread does not pay: measured on the developed
-            # N = 600 chute (10 x 5), 2 threads 15.8 M particle-steps/s against 18 M on one.
+            # Below ~1500 particles a second thread hardly pays: developed N = 600 chute
+            # (10 x 5), 23.6 M particle-steps/s on 2 threads against 21.8 M on one (median of
+            # 5 rounds, docs/performance.md); a second run uses the other core better.
             n_threads = 1 if n < AUTO_PARALLEL_MIN_PARTICLES else numba.get_num_threads()
         if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or not (
             1 <= n_threads <= numba.config.NUMBA_NUM_THREADS

@@ -220,7 +220,7 @@ def test_default_thread_count_is_one_for_small_systems():
 
 @pytest.mark.parametrize("n_threads", THREADS)
 def test_split_run_equals_unbroken_run_large(n_threads):
-    """N >= 1500 also exercises the parallel reduction/integration region."""
+    """A larger system (1600 particles, several list rebuilds) split by a checkpoint."""
     rng = np.random.default_rng(7)
     box = (10.5, 10.5)
     gx, gy, gz = np.meshgrid(np.arange(10) * 1.05, np.arange(10) * 1.05, 1.0 + np.arange(16) * 1.05, indexing="ij")

@@ -773,7 +773,7 @@ class DEMSystem:
 
     @property
     def forces(self) -> np.ndarray:
-        """(N, 3) read-only view: total force (contacts + m g) of the last evaluation."""
+        """(N, 3) read-only total force (contacts + m g) of the last evaluation (a view unless renumbered)."""
         return self._public(self._f)
 
     @property

@@ -6,12 +6,14 @@ Tiny systems (4 × 4 or 5 × 5 box, N ≤ 200) and, where the physics allows, a 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
 import signal
 
 import h5py
+import numba
 import numpy as np
 import pytest
 
@@ -110,6 +112,28 @@ def test_interrupt_writes_checkpoint_and_resume_equals_unbroken(unbroken, tmp_pa
     again_acc = PositionSum()
     again = run_chute(QUICK_STEADY, [again_acc], output=tmp_path, resume=True, progress=False)
     _same_run(result, again, acc, again_acc)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_two_thread_run_resumes_bit_identically(tmp_path):
+    """Two threads renumber the particles by height every 5000 steps (several times in this
+    run); the particle order and the chunk bounds go through the HDF5 checkpoint."""
+    params = dataclasses.replace(QUICK_STEADY, n_threads=2)
+    assert params.steps(params.max_time) > 3 * 5000
+    acc = PositionSum()
+    result = run_chute(params, [acc], progress=False)
+
+    def ctrl_c(count):
+        if count == 20:
+            signal.raise_signal(signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_chute(params, [PositionSum(ctrl_c)], output=tmp_path, checkpoint_every=None, progress=False)
+    stored = read_checkpoint(tmp_path / CHECKPOINT_NAME)
+    assert "particle_order" in stored["engine"]
+    resumed_acc = PositionSum()
+    resumed = run_chute(params, [resumed_acc], output=tmp_path, resume=True, progress=False)
+    _same_run(result, resumed, acc, resumed_acc)
 
 
 def test_a_kill_at_any_moment_leaves_a_resumable_checkpoint(unbroken, tmp_path):

@@ -10,7 +10,7 @@ per run, so the regenerated numbers equal the shipped ones (only the ``created``
 wall-time attributes differ).
 
 Choice of the runs (details and measurements in ``docs/validation.md``), all in a 10 × 5 box:
-N = 2000 flowing particles (h ≈ 37 d) at 21°, 22° and 23°; N = 1200 (h ≈ 22 d) at 24°;
+N = 2000 flowing particles (h ≈ 36 d) at 21°, 22° and 23°; N = 1200 (h ≈ 22 d) at 24°;
 N = 600 (h ≈ 11.5 d, the size of the paper's N = 2000 runs in its 20 × 10 box) at 26°,
 26.5°, 27.5° and 28°. By Eq 2 (θ1_stop = 17.6°, θ2_stop = 32.3°, A = 3.84) θ_stop ≈ 21.8°
 at h = 10.8, ≈ 20.0° at h = 22 and ≈ 19.1° at h = 36, and flows accelerate above

@@ -26,11 +26,11 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from dem_vs_lammps import CASES, THETA_DEG, contacts_per_particle, developed_configuration  # noqa: E402
+from dem_vs_lammps import (  # noqa: E402
+    CASES, THETA_DEG, contacts_per_particle, developed_configuration, developed_system,
+)
 
-from dem_reference.chute import ChuteParams  # noqa: E402
 from dem_reference.coarse_graining import CoarseGraining  # noqa: E402
-from dem_reference.system import DEMSystem  # noqa: E402
 
 
 def measure(n: int, develop: float, snapshots: int, steps_per_snapshot: int) -> dict:
@@ -38,10 +38,7 @@ def measure(n: int, develop: float, snapshots: int, steps_per_snapshot: int) -> 
     state = developed_configuration(n, develop, n_threads=1)
     box = tuple(float(v) for v in state["box"])
     theta = math.radians(THETA_DEG)
-    system = DEMSystem(state["flow_positions"], state["base_positions"], box,
-                       ChuteParams(theta_deg=THETA_DEG).gravity,
-                       time_step=float(state["time_step"]), velocities=state["flow_velocities"],
-                       angular_velocities=state["flow_angular_velocities"], n_threads=1)
+    system = developed_system(state, n_threads=1)
     height = float(system.positions[:, 2].max()) + 3.0
     cg = CoarseGraining(box=box, z_min=-2.0, z_max=math.ceil(height / 0.05) * 0.05, dz=0.05,
                         widths=(0.05, 1.0), theta=theta, n_threads=1)

@@ -44,8 +44,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
+from dem_reference import system as engine
 from dem_reference.chute import ChuteParams, make_initial_configuration
+from dem_reference.contact import N_SCRATCH_ROWS
 from dem_reference.lammps_io import write_data
 from dem_reference.system import DEMSystem
 
@@ -97,10 +100,17 @@ def developed_configuration(n: int, develop_time: float, n_threads: int) -> dict
     return state
 
 
+def developed_system(state: dict, n_threads: int, renumber_interval: int | None = None) -> DEMSystem:
+    """A ``DEMSystem`` started from a developed state (positions, velocities, spins)."""
+    return DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
+                     ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]),
+                     velocities=state["flow_velocities"], angular_velocities=state["flow_angular_velocities"],
+                     n_threads=n_threads, renumber_interval=renumber_interval)
+
+
 def contacts_per_particle(state: dict) -> tuple[float, float]:
     """(contacts per flowing particle M/N, coordination number Z = (2 M_ff + M_fb)/N)."""
-    system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
-                       ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]), n_threads=1)
+    system = developed_system(state, n_threads=1)
     ff, fb = system.contact_count()
     n = len(state["flow_positions"])
     return (ff + fb) / n, (2 * ff + fb) / n
@@ -110,18 +120,47 @@ def time_ours(state: dict, steps: int, n_threads: int, repeats: int,
               renumber_interval: int | None = None) -> list[float]:
     """Wall times of ``repeats`` runs of ``steps`` steps from the developed state
     (``renumber_interval``: that of ``DEMSystem``; None its default)."""
-    gravity = ChuteParams(theta_deg=THETA_DEG).gravity
     times = []
     for _ in range(repeats + 1):  # the first run only compiles / warms up
-        system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]), gravity,
-                           time_step=float(state["time_step"]), velocities=state["flow_velocities"],
-                           angular_velocities=state["flow_angular_velocities"], n_threads=n_threads,
-                           renumber_interval=renumber_interval)
+        system = developed_system(state, n_threads, renumber_interval)
         system.run(1)
         t0 = time.perf_counter()
         system.run(steps)
         times.append(time.perf_counter() - t0)
     return times[1:]
+
+
+@njit
+def _repeat_chunk_forces(k, c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl,
+                         sel, selb, scratch, fbuf, tbuf, stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
+    """``k`` force passes of work chunk ``c`` (the engine's kernel, for timing)."""
+    for q in range(k):
+        engine._chunk_forces(c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl,
+                             sel, selb, scratch, fbuf, tbuf, stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt)
+
+
+def _best_cpu_time(fn, *args, repeats: int, calls: int):
+    """(best CPU seconds per call of ``fn(calls, *args)`` over ``repeats``, its last output);
+    one untimed call first compiles."""
+    fn(1, *args)
+    best, out = math.inf, None
+    for _ in range(repeats):
+        t0 = time.process_time()
+        out = fn(calls, *args)
+        best = min(best, (time.process_time() - t0) / calls)
+    return best, out
+
+
+def _force_pass_args(system: DEMSystem, chunk: int) -> tuple:
+    """Arguments of :func:`_repeat_chunk_forces` (after ``k``) for one chunk of ``system``."""
+    L = system._lists
+    n = system.n_particles
+    buffers = (np.empty(len(L["ff_j"]), np.int64), np.empty(len(L["fb_j"]), np.int64),
+               np.empty((N_SCRATCH_ROWS, engine.BLOCK)), np.zeros((n, 3)), np.zeros((n, 3)))
+    lists = [L[k] for k in ("ff_off", "ff_i", "ff_j", "ff_shift", "ff_hist", "ff_last",
+                            "fb_off", "fb_i", "fb_j", "fb_shift", "fb_hist", "fb_last")]
+    return (chunk, system._row_split, system._x, system._v, system._w, system._base, *lists, *buffers,
+            system.step_count + 1, *system._law())
 
 
 def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, float]:
@@ -131,22 +170,12 @@ def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, floa
     (gather, SIMD law, scatter), ns per particle for the force reduction + kicks + drift,
     and ms per neighbour-list rebuild.
     """
-    from numba import njit
-
-    from dem_reference import system as engine
-    from dem_reference.contact import N_SCRATCH_ROWS
-
-    gravity = ChuteParams(theta_deg=THETA_DEG).gravity
-    system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]), gravity,
-                       time_step=float(state["time_step"]), velocities=state["flow_velocities"],
-                       angular_velocities=state["flow_angular_velocities"], n_threads=1)
+    system = developed_system(state, n_threads=1)
     system.run(2)
     ffi, ffj, ffs, ffh, ffl, fbi, fbj, fbs, fbh, fbl = system._pair_arrays()
     x, v, w, base = system._x, system._v, system._w, system._base
     n = len(x)
-    law = system._law()
     sel, selb = np.empty(len(ffj), np.int64), np.empty(len(fbj), np.int64)
-    scratch = np.empty((N_SCRATCH_ROWS, engine.BLOCK))
     fbuf, tbuf = np.zeros((1, n, 3)), np.zeros((1, n, 3))
 
     @njit
@@ -157,37 +186,18 @@ def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, floa
             count += engine._select(0, fbj.shape[0], x, base, fbi, fbj, fbs, selb, d2)
         return count
 
-    ffo, fbo = system._lists["ff_off"], system._lists["fb_off"]
-    split = np.array([0, n], dtype=np.int64)  # one chunk: every row
-
-    @njit
-    def forces(k, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl, split, sel, selb,
-               scratch, fbuf, tbuf, stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
-        for q in range(k):
-            engine._chunk_forces(0, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl,
-                                 sel, selb, scratch, fbuf[0], tbuf[0], stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d,
-                                 dt)
-
     @njit
     def finish(k, x, v, w, f, tq, ref, fbuf, tbuf):
         for _ in range(k):
             engine._finish(0, x.shape[0], x, v, w, f, tq, ref, fbuf, tbuf, 0.0, 0.0, -1.0, 1.0, 1e-5, 1e-4, 0.0, True)
 
-    def best(fn, *args):
-        fn(1, *args)
-        times = []
-        for _ in range(repeats):
-            t0 = time.process_time()
-            out = fn(calls, *args)
-            times.append(time.process_time() - t0)
-        return min(times) / calls, out
-
     d2 = system.params.diameter ** 2
-    t_select, count = best(select_only, x, base, ffi, ffj, ffs, fbi, fbj, fbs, sel, selb, d2)
-    t_forces, _ = best(forces, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl, split,
-                       sel, selb, scratch, fbuf, tbuf, system.step_count + 1, *law)
+    t_select, count = _best_cpu_time(select_only, x, base, ffi, ffj, ffs, fbi, fbj, fbs, sel, selb, d2,
+                                     repeats=repeats, calls=calls)
+    t_forces, _ = _best_cpu_time(_repeat_chunk_forces, *_force_pass_args(system, 0), repeats=repeats, calls=calls)
     xx, vv, ww = x.copy(), v.copy(), w.copy()
-    t_finish, _ = best(finish, xx, vv, ww, np.zeros((n, 3)), np.zeros((n, 3)), xx.copy(), fbuf, tbuf)
+    t_finish, _ = _best_cpu_time(finish, xx, vv, ww, np.zeros((n, 3)), np.zeros((n, 3)), xx.copy(), fbuf, tbuf,
+                                 repeats=repeats, calls=calls)
     rebuild_times = []
     L = system._lists
     for _ in range(repeats):
@@ -211,47 +221,15 @@ def chunk_times(state: dict, weight: float, repeats: int = 7, calls: int = 300) 
     """Balance of the two-thread work split: the chunk bounds that ``DEMSystem(n_threads=2)``
     chooses with contact weight ``weight`` (``CONTACT_COST_IN_LIST_ENTRIES``) on the developed
     state, and the single-thread CPU time [µs] of each chunk's force pass (best of ``repeats``)."""
-    from numba import njit
-
-    from dem_reference import system as engine
-    from dem_reference.contact import N_SCRATCH_ROWS
-
     saved = engine.CONTACT_COST_IN_LIST_ENTRIES
     engine.CONTACT_COST_IN_LIST_ENTRIES = weight
     try:
-        system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
-                           ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]),
-                           velocities=state["flow_velocities"],
-                           angular_velocities=state["flow_angular_velocities"], n_threads=2)
+        system = developed_system(state, n_threads=2)
         system.run(2)  # renumbered by height, chunk bounds set
     finally:
         engine.CONTACT_COST_IN_LIST_ENTRIES = saved
-    L = system._lists
-    lists = [L[k] for k in ("ff_off", "ff_i", "ff_j", "ff_shift", "ff_hist", "ff_last",
-                            "fb_off", "fb_i", "fb_j", "fb_shift", "fb_hist", "fb_last")]
-    n = system.n_particles
-    buffers = (np.empty(len(L["ff_j"]), np.int64), np.empty(len(L["fb_j"]), np.int64),
-               np.empty((N_SCRATCH_ROWS, engine.BLOCK)), np.zeros((n, 3)), np.zeros((n, 3)))
-
-    @njit
-    def forces(k, c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl, sel, selb,
-               scratch, fbuf, tbuf, stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
-        for q in range(k):
-            engine._chunk_forces(c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh,
-                                 fbl, sel, selb, scratch, fbuf, tbuf, stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d,
-                                 dt)
-
-    times = []
-    for c in range(2):
-        args = (c, system._row_split, system._x, system._v, system._w, system._base, *lists, *buffers,
-                system.step_count + 1, *system._law())
-        forces(1, *args)
-        best = math.inf
-        for _ in range(repeats):
-            t0 = time.process_time()
-            forces(calls, *args)
-            best = min(best, (time.process_time() - t0) / calls)
-        times.append(best * 1e6)
+    times = [_best_cpu_time(_repeat_chunk_forces, *_force_pass_args(system, c), repeats=repeats, calls=calls)[0] * 1e6
+             for c in range(2)]
     return system._row_split.copy(), times
 
 

@@ -30,7 +30,6 @@ __all__ = [
     "check_box_for_cutoff",
     "row_index",
     "transfer_history",
-    "transfer_history_renumbered",
     "wrap_positions_inplace",
 ]
 
@@ -266,39 +265,22 @@ def build_neighbour_list(x, base, lx, ly, cutoff):
 @njit(cache=True)
 def transfer_history(
     old_off, old_j, old_shift, old_hist, old_last, x_old, new_off, new_j, new_shift, new_hist, new_last,
-    x_new, partner_old, partner_new, lx, ly, valid_stamp,
+    x_new, order, flow_partners, partner_old, partner_new, lx, ly, valid_stamp,
 ):
     """Carry tangential history of touching pairs from the old list into the new one.
 
     An old entry is alive if ``old_last == valid_stamp`` (it touched at the last force
-    evaluation). A new entry is the same physical contact when its partner index agrees and
-    its x-y separation, evaluated with the pre-wrap positions ``x_old`` and the old shift,
-    agrees (to less than half a box) with the separation from ``x_new`` and the new shift.
-    ``partner_old``/``partner_new`` are the partner positions (flow array or base array).
-    Entries without a match get zero history and ``last = -1`` (never touched).
-    """
-    identity = np.arange(new_off.shape[0] - 1)
-    transfer_history_renumbered(old_off, old_j, old_shift, old_hist, old_last, x_old, new_off, new_j, new_shift,
-                                new_hist, new_last, x_new, identity, False, partner_old, partner_new, lx, ly,
-                                valid_stamp)
-
-
-@njit(cache=True)
-def transfer_history_renumbered(
-    old_off, old_j, old_shift, old_hist, old_last, x_old, new_off, new_j, new_shift, new_hist, new_last,
-    x_new, order, flow_partners, partner_old, partner_new, lx, ly, valid_stamp,
-):
-    """Carry tangential history of touching pairs from the old list into the new one, across a
-    renumbering of the flowing particles (:func:`transfer_history` is the case without).
-
-    New particle ``a`` is old particle ``order[a]``. For flow-flow lists
-    (``flow_partners``) partners are renumbered too, and a half-list pair may change rows:
-    an entry (a, b) is first looked for as (order[a], order[b]) in old row order[a], then as
-    (order[b], order[a]) in old row order[b], whose tangential spring is then negated
-    (ξ_ba = −ξ_ab: the relative velocity changes sign). Base partners keep their index.
-    The periodic image is matched as in :func:`transfer_history` (x-y separations within
-    half a box), with ``x_old`` the pre-wrap old positions (old numbering) and ``x_new`` the
-    wrapped new ones.
+    evaluation). New particle ``a`` is old particle ``order[a]`` (the identity at a plain
+    rebuild). A new entry is the same physical contact when its partner agrees and its x-y
+    separation, evaluated with the pre-wrap positions ``x_old`` (old numbering) and the old
+    shift, agrees (to less than half a box) with the separation from ``x_new`` and the new
+    shift; ``partner_old``/``partner_new`` are the partner positions (flow array or base
+    array). For flow-flow lists after a renumbering (``flow_partners``) partners are
+    renumbered too and a half-list pair may change rows: an entry (a, b) is first looked for
+    as (order[a], order[b]) in old row order[a], then as (order[b], order[a]) in old row
+    order[b], whose tangential spring is then negated (ξ_ba = −ξ_ab: the relative velocity
+    changes sign). Base partners keep their index. Entries without a match get zero history
+    and ``last = -1`` (never touched).
     """
     n = new_off.shape[0] - 1
     for a in range(n):

@@ -137,15 +137,14 @@ def _params(theta_deg: float, n_flow: int = REFERENCE_N_FLOW,
 
 def reference_runs() -> tuple[ReferenceRun, ...]:
     """The definition of the dataset (built lazily: ChuteParams imports the DEM package)."""
-    thin = tuple(ReferenceRun(f"reference_theta{theta:g}", _params(theta))
-                 for theta in REFERENCE_THETAS_DEG)
-    tall = tuple(ReferenceRun(f"reference_theta{theta:g}_n{TALL_N_FLOW}",
-                              _params(theta, TALL_N_FLOW, TALL_STEADY_WINDOW, TALL_MAX_TIME))
-                 for theta in TALL_THETAS_DEG)
-    deep = tuple(ReferenceRun(f"reference_theta{theta:g}_n{DEEP_N_FLOW}",
-                              _params(theta, DEEP_N_FLOW, DEEP_STEADY_WINDOW, DEEP_MAX_TIME))
-                 for theta in DEEP_THETAS_DEG)
-    return deep + tall + thin  # longest first: two workers finish together
+    groups = (  # (N, inclinations, detector window, longest wait, file suffix); longest first,
+        # so that two workers finish together
+        (DEEP_N_FLOW, DEEP_THETAS_DEG, DEEP_STEADY_WINDOW, DEEP_MAX_TIME, f"_n{DEEP_N_FLOW}"),
+        (TALL_N_FLOW, TALL_THETAS_DEG, TALL_STEADY_WINDOW, TALL_MAX_TIME, f"_n{TALL_N_FLOW}"),
+        (REFERENCE_N_FLOW, REFERENCE_THETAS_DEG, STEADY_WINDOW, MAX_TIME, ""),
+    )
+    return tuple(ReferenceRun(f"reference_theta{theta:g}{suffix}", _params(theta, n_flow, window, max_time))
+                 for n_flow, thetas, window, max_time, suffix in groups for theta in thetas)
 
 
 def select_runs(names: Sequence[str] | None = None) -> tuple[ReferenceRun, ...]:

@@ -47,8 +47,7 @@ from .contact import (
 from .integrate import VELOCITY_LIMIT, half_kick_and_drift
 from .params import ContactParams
 from .partition import (
-    build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, transfer_history_renumbered,
-    wrap_positions_inplace,
+    build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace,
 )
 from .snapshot import Contacts, Snapshot
 from .space import validate_box, wrap
@@ -258,23 +257,34 @@ def _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, 
 
 
 @njit(cache=True)
+def _relist(x_old, x_new, base, order, renumbered, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift,
+            fb_hist, fb_last, lx, ly, cutoff, valid_stamp):
+    """Both lists built for the wrapped positions ``x_new`` (particle ``a`` = old ``order[a]``),
+    the live histories carried over from the old lists (pre-wrap positions ``x_old``, old
+    numbering); ``renumbered`` lets flow-flow pairs change rows. Returns the 12 list arrays."""
+    n_off, n_j, n_shift, nb_off, nb_j, nb_shift = build_neighbour_list(x_new, base, lx, ly, cutoff)
+    n_hist = np.empty((n_j.shape[0], 3), dtype=np.float64)
+    n_last = np.empty(n_j.shape[0], dtype=np.int64)
+    transfer_history(ff_off, ff_j, ff_shift, ff_hist, ff_last, x_old, n_off, n_j, n_shift, n_hist, n_last,
+                                x_new, order, renumbered, x_old, x_new, lx, ly, valid_stamp)
+    nb_hist = np.empty((nb_j.shape[0], 3), dtype=np.float64)
+    nb_last = np.empty(nb_j.shape[0], dtype=np.int64)
+    transfer_history(fb_off, fb_j, fb_shift, fb_hist, fb_last, x_old, nb_off, nb_j, nb_shift, nb_hist,
+                                nb_last, x_new, order, False, base, base, lx, ly, valid_stamp)
+    return (n_off, row_index(n_off), n_j, n_shift, n_hist, n_last,
+            nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
+
+
+@njit(cache=True)
 def _rebuild(x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
              lx, ly, cutoff, valid_stamp):
     """Wrap positions, rebuild both lists, carry the live histories over; returns the new arrays."""
     x_old = x.copy()
     wrap_positions_inplace(x, lx, ly)
-    n_off, n_j, n_shift, nb_off, nb_j, nb_shift = build_neighbour_list(x, base, lx, ly, cutoff)
-    n_hist = np.empty((n_j.shape[0], 3), dtype=np.float64)
-    n_last = np.empty(n_j.shape[0], dtype=np.int64)
-    transfer_history(ff_off, ff_j, ff_shift, ff_hist, ff_last, x_old, n_off, n_j, n_shift, n_hist, n_last,
-                     x, x_old, x, lx, ly, valid_stamp)
-    nb_hist = np.empty((nb_j.shape[0], 3), dtype=np.float64)
-    nb_last = np.empty(nb_j.shape[0], dtype=np.int64)
-    transfer_history(fb_off, fb_j, fb_shift, fb_hist, fb_last, x_old, nb_off, nb_j, nb_shift, nb_hist, nb_last,
-                     x, base, base, lx, ly, valid_stamp)
+    lists = _relist(x_old, x, base, np.arange(x.shape[0]), False, ff_off, ff_j, ff_shift, ff_hist, ff_last,
+                    fb_off, fb_j, fb_shift, fb_hist, fb_last, lx, ly, cutoff, valid_stamp)
     ref[:, :] = x
-    return (n_off, row_index(n_off), n_j, n_shift, n_hist, n_last,
-            nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
+    return lists
 
 
 @njit(cache=True)
@@ -301,17 +311,9 @@ def _renumber(order, x, v, w, f, tq, base, ff_off, ff_j, ff_shift, ff_hist, ff_l
             f2[a, c] = f[i, c]
             tq2[a, c] = tq[i, c]
     wrap_positions_inplace(x2, lx, ly)
-    n_off, n_j, n_shift, nb_off, nb_j, nb_shift = build_neighbour_list(x2, base, lx, ly, cutoff)
-    n_hist = np.empty((n_j.shape[0], 3), dtype=np.float64)
-    n_last = np.empty(n_j.shape[0], dtype=np.int64)
-    transfer_history_renumbered(ff_off, ff_j, ff_shift, ff_hist, ff_last, x, n_off, n_j, n_shift, n_hist, n_last,
-                                x2, order, True, x, x2, lx, ly, valid_stamp)
-    nb_hist = np.empty((nb_j.shape[0], 3), dtype=np.float64)
-    nb_last = np.empty(nb_j.shape[0], dtype=np.int64)
-    transfer_history_renumbered(fb_off, fb_j, fb_shift, fb_hist, fb_last, x, nb_off, nb_j, nb_shift, nb_hist,
-                                nb_last, x2, order, False, base, base, lx, ly, valid_stamp)
-    return (x2, v2, w2, f2, tq2, x2.copy(), n_off, row_index(n_off), n_j, n_shift, n_hist, n_last,
-            nb_off, row_index(nb_off), nb_j, nb_shift, nb_hist, nb_last)
+    lists = _relist(x, x2, base, order, True, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift,
+                    fb_hist, fb_last, lx, ly, cutoff, valid_stamp)
+    return (x2, v2, w2, f2, tq2, x2.copy()) + lists
 
 
 @njit(cache=True)
@@ -676,9 +678,7 @@ class DEMSystem:
                 or renumber_interval < 0):
             raise ValueError(f"renumber_interval must be an integer >= 0 (0: never), got {renumber_interval!r}")
         self.renumber_interval = int(renumber_interval)
-        # internal row k holds the caller's particle self._order[k] (None: identity)
-        self._order = None
-        self._rank = None
+        self._set_order(None)
         self.cutoff = params.diameter + self.skin
         check_box_for_cutoff(self.box, self.cutoff)
 
@@ -816,10 +816,17 @@ class DEMSystem:
         self._x, self._v, self._w, self._f, self._tq, self._ref = out[:6]
         self._lists = dict(zip(_LIST_KEYS, out[6:]))
         self._row_split = self._balanced_row_split()
-        self._order = order if self._order is None else self._order[order]
-        self._rank = np.empty_like(self._order)
-        self._rank[self._order] = np.arange(self._order.size)
+        self._set_order(order if self._order is None else self._order[order])
         self.n_rebuilds += 1
+
+    def _set_order(self, order: np.ndarray | None) -> None:
+        """Internal row k holds the caller's particle ``order[k]`` (None: identity); keeps the
+        inverse permutation for the public arrays."""
+        self._order = order
+        self._rank = None
+        if order is not None:
+            self._rank = np.empty_like(order)
+            self._rank[order] = np.arange(order.size)
 
     def _balanced_row_split(self) -> np.ndarray:
         """Chunk boundaries (n_threads + 1,) in particle index: equal estimated force cost
@@ -831,11 +838,12 @@ class DEMSystem:
         L = self._lists
         d2 = self.params.diameter ** 2
         for kind, partner in (("ff", self._x), ("fb", self._base)):
-            i, j, shift = L[kind + "_i"], L[kind + "_j"], L[kind + "_shift"]
-            sep = self._x[i] - partner[j]
-            sep[:, :2] += shift
-            touching = np.einsum("ij,ij->i", sep, sep) < d2
-            cost += np.bincount(i, weights=1.0 + CONTACT_COST_IN_LIST_ENTRIES * touching, minlength=n)
+            i = L[kind + "_i"]
+            selected = np.empty(i.shape[0], dtype=np.int64)
+            count = _select(0, i.shape[0], self._x, partner, i, L[kind + "_j"], L[kind + "_shift"], selected, d2)
+            weights = np.ones(i.shape[0])
+            weights[selected[:count]] += CONTACT_COST_IN_LIST_ENTRIES
+            cost += np.bincount(i, weights=weights, minlength=n)
         cumulative = np.cumsum(cost)
         targets = cumulative[-1] * np.arange(1, n_chunks) / n_chunks
         inner = np.searchsorted(cumulative, targets, side="right")
@@ -1017,11 +1025,7 @@ class DEMSystem:
             if split[0] != 0 or split[-1] != n or np.any(np.diff(split) < 0):
                 raise ValueError(f"state['row_split'] must be non-decreasing chunk bounds from 0 to {n}, "
                                  f"got {split.tolist()}")
-        self._order = order
-        self._rank = None
-        if order is not None:
-            self._rank = np.empty_like(order)
-            self._rank[order] = np.arange(n)
+        self._set_order(order)
         self._x[:] = state["positions"]
         self._v[:] = state["velocities"]
         self._w[:] = state["angular_velocities"]

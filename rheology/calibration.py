@@ -41,6 +41,7 @@ from .tensors import decompose
 
 __all__ = [
     "PARTICLE_DENSITY",
+    "paper_value_text",
     "PAPER_MU_I",
     "PAPER_ANISOTROPIC",
     "PAPER_ERRORS",
@@ -547,6 +548,15 @@ class CalibrationData:
         return self.values[key]
 
 
+def paper_value_text(paper: float, paper_error: float | None) -> str:
+    """A paper coefficient as printed in tables: ``—`` if the paper gives none, else
+    ``value`` or ``value ± error``."""
+    text = "—" if not math.isfinite(paper) else f"{paper:.4g}"
+    if paper_error is not None:
+        text += f" ± {paper_error:g}"
+    return text
+
+
 @dataclass(frozen=True)
 class CalibrationResult:
     """Fitted coefficients of Eqs 40–41 and the density closure, with uncertainties.
@@ -611,9 +621,7 @@ class CalibrationResult:
                  f"{self.n_bulk} bulk points, {self.n_fitted} fitted",
                  f"{'coefficient':<17}{'fit':>12} {'± std err':>11}   {'paper':>10}"]
         for name, value, error, paper, paper_error in self.coefficient_table():
-            paper_text = "—" if not math.isfinite(paper) else f"{paper:.4g}"
-            if paper_error is not None:
-                paper_text += f" ± {paper_error:g}"
+            paper_text = paper_value_text(paper, paper_error)
             flag = "   (undetermined)" if name in self.undetermined else ""
             lines.append(f"{name:<17}{value:>12.5g} {error:>11.2g}   {paper_text:>10}{flag}")
         if self.undetermined:

@@ -40,6 +40,7 @@ from rheology.calibration import (
     BulkSelection,
     CalibrationResult,
     calibrate,
+    paper_value_text,
     profile_points,
     select_bulk,
 )
@@ -220,11 +221,8 @@ class Comparison:
                "", "## Calibrated coefficients (standard errors) beside the paper's", "",
                "| coefficient | this calibration | paper |", "|---|---|---|"]
         for name, value, error, paper, paper_error in cal.coefficient_table():
-            paper_text = "—" if not math.isfinite(paper) else f"{paper:.4g}"
-            if paper_error is not None:
-                paper_text += f" ± {paper_error:g}"
             flag = " (undetermined)" if name in cal.undetermined else ""
-            out.append(f"| {name} | {value:.4g} ± {error:.2g}{flag} | {paper_text} |")
+            out.append(f"| {name} | {value:.4g} ± {error:.2g}{flag} | {paper_value_text(paper, paper_error)} |")
         out += ["", "## Runs", "", "| run | θ [deg] | N | surface z | bulk z range | bulk I | "
                 "bulk / fitted points |", "|---|---|---|---|---|---|---|"]
         for s in cal.sources:

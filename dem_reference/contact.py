@@ -30,7 +30,7 @@ import math
 
 from numba import njit
 
-__all__ = ["contact_force", "contact_energy", "contact_block", "N_SCRATCH_ROWS"]
+__all__ = ["contact_force", "contact_energy", "contact_block", "contact_block_evaluate", "N_SCRATCH_ROWS"]
 
 
 @njit(cache=True)
@@ -202,6 +202,58 @@ def contact_block(s, m, kn, kt, inv_kt, damp_n, damp_t, mu, diameter, dt):
         s[HX, c] = ratio * (hx + gx) - gx if capped else hx
         s[HY, c] = ratio * (hy + gy) - gy if capped else hy
         s[HZ, c] = ratio * (hz + gz) - gz if capped else hz
+        fsx *= ratio
+        fsy *= ratio
+        fsz *= ratio
+        s[FX, c] = dx * ccel + fsx
+        s[FY, c] = dy * ccel + fsy
+        s[FZ, c] = dz * ccel + fsz
+        s[TX, c] = -0.5 * (dy * fsz - dz * fsy)
+        s[TY, c] = -0.5 * (dz * fsx - dx * fsz)
+        s[TZ, c] = -0.5 * (dx * fsy - dy * fsx)
+
+
+# No fastmath here: the forces must be those of contact_force(update=False) bit for bit
+# (snapshots, energies and the set-up forces use them; the shipped reference data were made
+# with the scalar law). Written out beside contact_block, not shared with it, because that
+# one contracts to fused multiply-adds, which changes the rounding.
+@njit(cache=True, error_model="numpy")
+def contact_block_evaluate(s, m, kn, kt, damp_n, damp_t, mu, diameter):
+    """:func:`contact_force` with ``update=False`` on ``m`` contacts at once, SIMD-friendly.
+
+    Same scratch layout as :func:`contact_block`: rows DX..HZ are inputs (ξ is the stored
+    history, not advanced), rows FX..TZ outputs (force on i, torque); rows HX..HZ are left
+    unchanged. Bit-for-bit equal to the scalar law (no contraction, the cap a select).
+    """
+    for c in range(m):
+        dx = s[DX, c]
+        dy = s[DY, c]
+        dz = s[DZ, c]
+        rsq = dx * dx + dy * dy + dz * dz
+        r = math.sqrt(rsq)
+        rinv = 1.0 / r
+        rsqinv = rinv * rinv
+        vrx = s[VX, c]
+        vry = s[VY, c]
+        vrz = s[VZ, c]
+        wx = s[WX, c]
+        wy = s[WY, c]
+        wz = s[WZ, c]
+        vnnr = vrx * dx + vry * dy + vrz * dz
+        vnx = dx * vnnr * rsqinv
+        vny = dy * vnnr * rsqinv
+        vnz = dz * vnnr * rsqinv
+        vtx = vrx - vnx + (dy * wz - dz * wy)
+        vty = vry - vny + (dz * wx - dx * wz)
+        vtz = vrz - vnz + (dx * wy - dy * wx)
+        ccel = kn * (diameter - r) * rinv - damp_n * vnnr * rsqinv
+        fsx = -(kt * s[HX, c] + damp_t * vtx)
+        fsy = -(kt * s[HY, c] + damp_t * vty)
+        fsz = -(kt * s[HZ, c] + damp_t * vtz)
+        fs2 = fsx * fsx + fsy * fsy + fsz * fsz
+        fcap = mu * abs(ccel * r)
+        ratio_capped = fcap / math.sqrt(fs2)  # for every contact (no branch); unused if not capped
+        ratio = ratio_capped if fs2 > fcap * fcap else 1.0  # × 1.0 is exact
         fsx *= ratio
         fsy *= ratio
         fsz *= ratio

@@ -7,7 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Contacts", "Snapshot", "SnapshotAccumulator"]
+__all__ = ["Contacts", "Snapshot", "SnapshotView", "SnapshotAccumulator"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,19 @@ class Snapshot:
     box: tuple[float, float]
     mass: float = 1.0
     diameter: float = 1.0
+
+
+@dataclass(frozen=True)
+class SnapshotView(Snapshot):
+    """A :class:`Snapshot` whose arrays are read-only views of a running ``DEMSystem``.
+
+    Made by ``DEMSystem._snapshot_view()`` for accumulators that consume a snapshot at once
+    (``accepts_snapshot_views``): valid only until the system advances, positions not
+    wrapped in x, y, particles in the system's internal numbering. The system's invariants
+    hold for it (finite state — a step stops on a non-finite or runaway velocity —, contact
+    indices in range, flow-flow branch z = z_i − z_j by construction), so a consumer may skip
+    re-checking them.
+    """
 
 
 @runtime_checkable

@@ -42,14 +42,14 @@ from numba import njit, prange
 
 from .contact import (
     DX, DY, DZ, FX, FY, FZ, HX, HY, HZ, N_SCRATCH_ROWS, TX, TY, TZ, VX, VY, VZ, WX, WY, WZ, contact_block,
-    contact_energy, contact_force,
+    contact_block_evaluate, contact_energy,
 )
 from .integrate import VELOCITY_LIMIT, half_kick_and_drift
 from .params import ContactParams
 from .partition import (
     build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace,
 )
-from .snapshot import Contacts, Snapshot
+from .snapshot import Contacts, Snapshot, SnapshotView
 from .space import validate_box, wrap
 
 __all__ = ["DEMSystem", "SimulationBlowUpError"]
@@ -429,21 +429,9 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
     advancing the history: (i, j, is_base, force, branch, point, energy, torque).
     Histories are those of the last force evaluation (``last == stamp``), else zero."""
     d2 = diameter * diameter
-    m = 0
-    for p in range(ff_j.shape[0]):
-        i = ff_i[p]
-        j = ff_j[p]
-        dx = x[i, 0] - x[j, 0] + ff_shift[p, 0]
-        dy = x[i, 1] - x[j, 1] + ff_shift[p, 1]
-        dz = x[i, 2] - x[j, 2]
-        m += dx * dx + dy * dy + dz * dz < d2
-    for p in range(fb_j.shape[0]):
-        i = fb_i[p]
-        b = fb_j[p]
-        dx = x[i, 0] - base[b, 0] + fb_shift[p, 0]
-        dy = x[i, 1] - base[b, 1] + fb_shift[p, 1]
-        dz = x[i, 2] - base[b, 2]
-        m += dx * dx + dy * dy + dz * dz < d2
+    sel = np.empty(max(ff_j.shape[0], fb_j.shape[0]), dtype=np.int64)
+    m = (_select(0, ff_j.shape[0], x, x, ff_i, ff_j, ff_shift, sel, d2)
+         + _select(0, fb_j.shape[0], x, base, fb_i, fb_j, fb_shift, sel, d2))
     ci = np.empty(m, dtype=np.int64)
     cj = np.empty(m, dtype=np.int64)
     cb = np.empty(m, dtype=np.bool_)
@@ -453,19 +441,24 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
     point = np.empty((m, 3))
     energy = np.empty(m)
     _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
-                        fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, ci, cj, cb, force,
-                        branch, point, True, torque, energy)
+                        fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, sel,
+                        np.empty((N_SCRATCH_ROWS, BLOCK)), ci, cj, cb, force, branch, point, True, torque, energy)
     return ci, cj, cb, force, branch, point, energy, torque
 
 
 @njit(cache=True)
 def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
-                        fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, ci, cj, cb, force,
-                        branch, point, with_extras, torque, energy):
-    """The contact table of the current state, in one pass, into preallocated buffers of at least
-    as many rows as list entries; returns the number M of contacts written (rows [0, M)).
-    With ``with_extras`` also the torque on i and the elastic energy of each contact
-    (``_contact_table``); without, the snapshot fast path skips them (pass empty arrays)."""
+                        fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, sel, scratch, ci, cj, cb,
+                        force, branch, point, with_extras, torque, energy):
+    """The contact table of the current state into preallocated buffers of at least as many
+    rows as list entries; returns the number M of contacts written (rows [0, M)).
+
+    As a step does it: branch-free selection of the touching entries (``sel``: scratch of at
+    least as many rows as the longer list), then the law in blocks (``scratch``: (18, BLOCK))
+    with the SIMD form of ``contact_force(update=False)`` — the same bits, half the time of
+    the scalar law at a snapshot. With ``with_extras`` also the torque on i and the elastic
+    energy of each contact (``_contact_table``); without, the snapshot fast path skips them
+    (pass empty arrays)."""
     d2 = diameter * diameter
     zero = np.zeros((1, 3))
     k = 0
@@ -480,43 +473,62 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
         dn = dn_fb if is_base else dn_ff
         dtg = dt_fb if is_base else dt_ff
         scale = 0.5 if is_base else 1.0
-        for p in range(jj.shape[0]):
-            i = ii[p]
-            j = jj[p]
-            dx = x[i, 0] - partner[j, 0] + shift[p, 0]
-            dy = x[i, 1] - partner[j, 1] + shift[p, 1]
-            dz = x[i, 2] - partner[j, 2]
-            if dx * dx + dy * dy + dz * dz >= d2:
-                continue
-            if is_base:
-                vrx, vry, vrz = v[i, 0], v[i, 1], v[i, 2]
-                wx, wy, wz = 0.5 * w[i, 0], 0.5 * w[i, 1], 0.5 * w[i, 2]
-            else:
-                vrx, vry, vrz = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
-                wx, wy, wz = 0.5 * (w[i, 0] + w[j, 0]), 0.5 * (w[i, 1] + w[j, 1]), 0.5 * (w[i, 2] + w[j, 2])
-            alive = last[p] == stamp
-            h = hist if alive else zero
-            q = p if alive else 0
-            fx, fy, fz, tx, ty, tz = contact_force(dx, dy, dz, vrx, vry, vrz, wx, wy, wz, h, q, kn, kt, dn, dtg, mu,
-                                                   diameter, dt, False)
-            ci[k] = i
-            cj[k] = j
-            cb[k] = is_base
-            force[k, 0] = fx
-            force[k, 1] = fy
-            force[k, 2] = fz
-            branch[k, 0] = scale * dx
-            branch[k, 1] = scale * dy
-            branch[k, 2] = scale * dz
-            point[k, 0] = x[i, 0] - 0.5 * dx
-            point[k, 1] = x[i, 1] - 0.5 * dy
-            point[k, 2] = x[i, 2] - 0.5 * dz
-            if with_extras:
-                torque[k, 0] = tx
-                torque[k, 1] = ty
-                torque[k, 2] = tz
-                energy[k] = contact_energy(dx, dy, dz, h, q, kn, kt, diameter)
-            k += 1
+        nc = _select(0, jj.shape[0], x, partner, ii, jj, shift, sel, d2)
+        for b0 in range(0, nc, BLOCK):
+            m = min(BLOCK, nc - b0)
+            for c in range(m):  # gather
+                p = sel[b0 + c]
+                i = ii[p]
+                j = jj[p]
+                scratch[DX, c] = x[i, 0] - partner[j, 0] + shift[p, 0]
+                scratch[DY, c] = x[i, 1] - partner[j, 1] + shift[p, 1]
+                scratch[DZ, c] = x[i, 2] - partner[j, 2]
+                if is_base:
+                    scratch[VX, c] = v[i, 0]
+                    scratch[VY, c] = v[i, 1]
+                    scratch[VZ, c] = v[i, 2]
+                    scratch[WX, c] = 0.5 * w[i, 0]
+                    scratch[WY, c] = 0.5 * w[i, 1]
+                    scratch[WZ, c] = 0.5 * w[i, 2]
+                else:
+                    scratch[VX, c] = v[i, 0] - v[j, 0]
+                    scratch[VY, c] = v[i, 1] - v[j, 1]
+                    scratch[VZ, c] = v[i, 2] - v[j, 2]
+                    scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
+                    scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
+                    scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
+                # history of the last force evaluation, zero for a contact that was not touching then
+                alive = last[p] == stamp
+                scratch[HX, c] = hist[p, 0] if alive else 0.0
+                scratch[HY, c] = hist[p, 1] if alive else 0.0
+                scratch[HZ, c] = hist[p, 2] if alive else 0.0
+            contact_block_evaluate(scratch, m, kn, kt, dn, dtg, mu, diameter)
+            for c in range(m):  # write the table
+                p = sel[b0 + c]
+                i = ii[p]
+                dx = scratch[DX, c]
+                dy = scratch[DY, c]
+                dz = scratch[DZ, c]
+                ci[k] = i
+                cj[k] = jj[p]
+                cb[k] = is_base
+                force[k, 0] = scratch[FX, c]
+                force[k, 1] = scratch[FY, c]
+                force[k, 2] = scratch[FZ, c]
+                branch[k, 0] = scale * dx
+                branch[k, 1] = scale * dy
+                branch[k, 2] = scale * dz
+                point[k, 0] = x[i, 0] - 0.5 * dx
+                point[k, 1] = x[i, 1] - 0.5 * dy
+                point[k, 2] = x[i, 2] - 0.5 * dz
+                if with_extras:
+                    torque[k, 0] = scratch[TX, c]
+                    torque[k, 1] = scratch[TY, c]
+                    torque[k, 2] = scratch[TZ, c]
+                    alive = last[p] == stamp
+                    energy[k] = contact_energy(dx, dy, dz, hist if alive else zero, p if alive else 0, kn, kt,
+                                               diameter)
+                k += 1
     return k
 
 
@@ -940,11 +952,12 @@ class DEMSystem:
                        np.empty(rows, dtype=np.bool_), np.empty((rows, 3)), np.empty((rows, 3)),
                        np.empty((rows, 3)))
             self._snapshot_buffers = buffers
+            self._snapshot_scratch = (np.empty(rows, dtype=np.int64), np.empty((N_SCRATCH_ROWS, BLOCK)))
         m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
-                                *buffers, False, _NO_TORQUES, _NO_ENERGIES)
+                                *self._snapshot_scratch, *buffers, False, _NO_TORQUES, _NO_ENERGIES)
         ci, cj, cb, force, branch, point = (self._readonly(b[:m]) for b in buffers)
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
-        return Snapshot(
+        return SnapshotView(
             time=self.time, positions=self._readonly(self._x), velocities=self._readonly(self._v),
             angular_velocities=self._readonly(self._w), contacts=contacts, box=self.box, mass=self.params.mass,
             diameter=self.params.diameter,

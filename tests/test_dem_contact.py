@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dem_reference import contact as law
 from dem_reference.contact import contact_force
 from dem_reference.params import ContactParams
 from dem_reference.system import DEMSystem
@@ -152,6 +153,41 @@ def test_kernel_matches_naive_pair_force_random():
         assert np.allclose(out[:3], force, rtol=1e-10, atol=1e-12 * scale)
         assert np.allclose(out[3:], torque, rtol=1e-10, atol=1e-12 * scale)
         assert np.allclose(hist[0], xi_new, rtol=1e-10, atol=1e-16)
+
+
+def test_block_evaluation_is_the_scalar_law_bit_for_bit():
+    """Snapshots evaluate forces with the SIMD block form; it must give exactly the bits of
+    ``contact_force(update=False)`` (sliding and sticking contacts, base and flow pairs)."""
+    rng = np.random.default_rng(7)
+    p = ContactParams()
+    m = 300
+    s = np.zeros((law.N_SCRATCH_ROWS, m))
+    direction = rng.normal(size=(m, 3))
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    sep = direction * (1.0 - rng.uniform(0, 0.01, size=(m, 1)))
+    v_rel = rng.normal(size=(m, 3))
+    spin = rng.normal(size=(m, 3)) * 5
+    # histories from tiny (sticking) to large (Coulomb cap active)
+    xi = rng.normal(size=(m, 3)) * 10.0 ** rng.uniform(-6, -0.5, size=(m, 1))
+    rows = (law.DX, law.DY, law.DZ, law.VX, law.VY, law.VZ, law.WX, law.WY, law.WZ, law.HX, law.HY, law.HZ)
+    for a, row in enumerate(rows):
+        s[row] = np.concatenate([sep, v_rel, spin, xi], axis=1)[:, a]
+    damping = (0.5 * p.normal_damping, 0.5 * p.tangential_damping)
+    law.contact_block_evaluate(s, m, p.normal_stiffness, p.tangential_stiffness, *damping,
+                               p.friction_coefficient, 1.0)
+    capped = 0
+    for c in range(m):
+        hist = xi[c:c + 1].copy()
+        out = contact_force(*sep[c], *v_rel[c], *spin[c], hist, 0, p.normal_stiffness, p.tangential_stiffness,
+                            *damping, p.friction_coefficient, 1.0, 1e-4, False)
+        block = [s[row, c] for row in (law.FX, law.FY, law.FZ, law.TX, law.TY, law.TZ)]
+        assert block == list(out), c
+        assert np.array_equal(hist[0], xi[c])  # evaluation only: the history is not advanced
+        normal = (sep[c] @ np.array(out[:3])) / np.linalg.norm(sep[c])
+        tangential = np.linalg.norm(np.array(out[:3]) - normal * sep[c] / np.linalg.norm(sep[c]))
+        capped += tangential >= p.friction_coefficient * abs(normal) * (1 - 1e-9)
+    assert 0.1 * m < capped < 0.9 * m  # both branches of the cap were exercised
+    np.testing.assert_array_equal(np.stack([s[law.HX], s[law.HY], s[law.HZ]], axis=1), xi)
 
 
 def test_system_torques_equal_lever_cross_tangential_force():

@@ -257,3 +257,27 @@ def test_snapshot_view_equals_snapshot():
     # positions of the view are not wrapped into the box; the wrapped ones agree modulo the box
     np.testing.assert_allclose(np.mod(view.positions[:, :2], box), copy.positions[:, :2], atol=1e-12)
     assert not view.contacts.force.flags.writeable
+
+
+def test_coarse_graining_a_view_equals_coarse_graining_the_copy():
+    """``CoarseGraining`` trusts a ``SnapshotView`` (skips its input pass): the profiles from
+    views of a run equal those from the copying ``snapshot()`` bit for bit."""
+    from dem_reference.coarse_graining import CoarseGraining
+    from dem_reference.snapshot import SnapshotView
+
+    x, xb, box, v, w = _dense_gas(1)
+    system = DEMSystem(x, xb, box=box, gravity=(0.3, 0.0, -1.0), velocities=v, angular_velocities=w,
+                       n_threads=1)
+    z_max = float(np.ceil(x[:, 2].max())) + 4.0
+    from_views, from_copies = (CoarseGraining(box=box, z_min=-2.0, z_max=z_max) for _ in range(2))
+    for _ in range(3):
+        system.run(20)
+        view = system._snapshot_view()
+        assert isinstance(view, SnapshotView) and not isinstance(system.snapshot(), SnapshotView)
+        from_views.accumulate(view)
+        from_copies.accumulate(system.snapshot())
+    for width in (0.05, 1.0):
+        a, b = from_views.fields(width), from_copies.fields(width)
+        assert a.keys() == b.keys()
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)

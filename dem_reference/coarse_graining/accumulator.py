@@ -16,6 +16,7 @@ from typing import Any, Mapping
 import numba
 import numpy as np
 
+from ..snapshot import SnapshotView
 from . import moments as mo
 from .fields import profile_fields
 from .kernels import SMALL_SEGMENT, get_kernel
@@ -393,9 +394,12 @@ class CoarseGraining:
         positions, velocities, force, branch = (np.ascontiguousarray(a) for a in
                                                 (positions, velocities, force, branch))
         is_base = np.ascontiguousarray(is_base)
-        code, index = mo.check_snapshot(positions, velocities, ci, cj, is_base, force, branch,
-                                        1e-9 * max(1.0, abs(self.params.z_min),
-                                                   abs(self.params.z_max)))
+        if isinstance(snapshot, SnapshotView):
+            code, index = 0, -1  # a DEMSystem's view holds its invariants: skip the O(N + M) pass
+        else:
+            code, index = mo.check_snapshot(positions, velocities, ci, cj, is_base, force, branch,
+                                            1e-9 * max(1.0, abs(self.params.z_min),
+                                                       abs(self.params.z_max)))
         if code:
             raise ValueError({
                 1: "snapshot positions/velocities contain NaN or inf (particle {index})",

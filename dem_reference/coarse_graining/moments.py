@@ -302,26 +302,52 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
                 row[m, 7] += pm * fxy
                 row[m, 8] += pm * fxz
                 row[m, 9] += pm * fyz
+        # the end-point charges summed over the threads' slots (one slot: no inner loop,
+        # ~15 % of the deposit); 0.0 + c keeps the sum's bits those of the general loop
         occupied = False
-        for q in range(N_FLOW_CHARGES):
-            acc = 0.0
-            for t in range(n_slots):
-                acc += charges[t, i, q]
-                charges[t, i, q] = 0.0
-            total[q] = acc
-            if acc != 0.0:
-                occupied = True
+        if n_slots == 1:
+            charge = charges[0, i]
+            for q in range(N_FLOW_CHARGES):
+                acc = 0.0 + charge[q]
+                charge[q] = 0.0
+                total[q] = acc
+                occupied |= acc != 0.0
+        else:
+            for q in range(N_FLOW_CHARGES):
+                acc = 0.0
+                for t in range(n_slots):
+                    acc += charges[t, i, q]
+                    charges[t, i, q] = 0.0
+                total[q] = acc
+                occupied |= acc != 0.0
         if not occupied or j >= nb:
             continue  # nothing to deposit, or G(z_grid − z) = 0 everywhere
         if j < 0:  # G = 1 at every grid point
             for q in range(N_FLOW_CHARGES):
                 steps[0, q] += total[q]
             continue
+        # scalars again (registers), as for the particle quantities above
+        t0, t1, t2, t3, t4 = total[0], total[1], total[2], total[3], total[4]
+        t5, t6, t7, t8, t9 = total[5], total[6], total[7], total[8], total[9]
+        t10, t11, t12, t13, t14 = total[10], total[11], total[12], total[13], total[14]
         row = g_flow[j]
         for m in range(n_g):
             pm = powers[m]
-            for q in range(N_FLOW_CHARGES):
-                row[m, q] += pm * total[q]
+            row[m, 0] += pm * t0
+            row[m, 1] += pm * t1
+            row[m, 2] += pm * t2
+            row[m, 3] += pm * t3
+            row[m, 4] += pm * t4
+            row[m, 5] += pm * t5
+            row[m, 6] += pm * t6
+            row[m, 7] += pm * t7
+            row[m, 8] += pm * t8
+            row[m, 9] += pm * t9
+            row[m, 10] += pm * t10
+            row[m, 11] += pm * t11
+            row[m, 12] += pm * t12
+            row[m, 13] += pm * t13
+            row[m, 14] += pm * t14
 
 
 @njit(cache=True)

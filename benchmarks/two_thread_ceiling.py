@@ -1,0 +1,148 @@
+"""What two threads can gain on this machine when they share nothing.
+
+The developed chute of ``benchmarks/dem_vs_lammps.py`` (``developed_configuration``, θ = 24°)
+is duplicated: the copy and its base are shifted up by the layer height + 10 d, so the two
+copies never interact (over the few thousand steps timed the upper copy only falls freely).
+With two threads and the height renumbering, each thread owns exactly one copy
+(``row_split`` is printed): no particle of one thread is near a particle of the other, so
+there is no cross-core traffic of positions or forces at all. What remains is what a step
+synchronised twice (two parallel regions per step) costs on these cores.
+
+Per round, interleaved: one copy on one thread (``single 1T``), both copies on one thread
+(``double 1T``), both copies on two threads (``double 2T``), one copy on two threads
+(``single 2T``, the split of the benchmark proper). Medians of the per-round wall times per
+step and the per-round ratios; ``double 1T / double 2T`` is the speed-up of two threads with
+perfectly independent halves (ideal 2).
+
+Then the cost of one parallel region itself: a ``prange`` over two chunks of pure arithmetic
+(a dependent chain, no memory traffic) of T µs each, against the same work on one thread;
+speed-up S = 2T / (T + o) gives the per-region overhead o = T (2/S − 1).
+
+    python benchmarks/two_thread_ceiling.py --cases 600 2000 --rounds 9
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+from numba import njit, prange
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dem_vs_lammps import CASES, THETA_DEG, developed_configuration  # noqa: E402
+
+from dem_reference import DEMSystem  # noqa: E402
+from dem_reference.chute import ChuteParams  # noqa: E402
+
+
+def doubled(state: dict) -> dict:
+    """Two non-interacting copies of a developed state (base and flow shifted up)."""
+    x, base = state["flow_positions"], state["base_positions"]
+    shift = np.array([0.0, 0.0, x[:, 2].max() + 10.0 - base[:, 2].min()])
+    out = dict(state)
+    out["flow_positions"] = np.concatenate([x, x + shift])
+    out["base_positions"] = np.concatenate([base, base + shift])
+    for k in ("flow_velocities", "flow_angular_velocities"):
+        out[k] = np.concatenate([state[k], state[k]])
+    return out
+
+
+def step_time(state: dict, n_threads: int, steps: int) -> tuple[float, list[int]]:
+    """Wall time per step [s] of ``steps`` steps (after one compiled warm-up step)."""
+    system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
+                       ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]),
+                       velocities=state["flow_velocities"], angular_velocities=state["flow_angular_velocities"],
+                       n_threads=n_threads, renumber_interval=None if n_threads == 1 else 10**9)
+    system.run(1)  # renumbers by height (two threads) and compiles
+    t0 = time.perf_counter()
+    system.run(steps)
+    return (time.perf_counter() - t0) / steps, system._row_split.tolist()
+
+
+@njit
+def _chain(a, k, length):
+    s = a[k]
+    for _ in range(length):
+        s = s * 0.999999 + 1e-7
+    a[k] = s
+
+
+@njit(parallel=True)
+def _regions(a, count, length):
+    for _ in range(count):
+        for c in prange(2):
+            _chain(a, c, length)
+
+
+@njit
+def _serial(a, count, length):
+    for _ in range(count):
+        for c in range(2):
+            _chain(a, c, length)
+
+
+def region_overhead(rounds: int) -> None:
+    """Two-thread speed-up of regions of pure arithmetic, and the implied cost per region."""
+    a = np.ones(16)
+    _regions(a, 1, 1)
+    _serial(a, 1, 1)
+    for length in (1000, 2500, 10000):
+        speedups, unit = [], []
+        count = max(100, 10**7 // length)
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            _serial(a, count, length)
+            t1 = time.perf_counter()
+            _regions(a, count, length)
+            t2 = time.perf_counter()
+            speedups.append((t1 - t0) / (t2 - t1))
+            unit.append((t1 - t0) / (2 * count))
+        s, t = float(np.median(speedups)), float(np.median(unit))
+        print(f"  work per thread per region {t * 1e6:6.2f} µs: speed-up median {s:.2f} "
+              f"[{min(speedups):.2f}-{max(speedups):.2f}], overhead per region {t * (2 / s - 1) * 1e6:.2f} µs")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, nargs="+", default=[600, 2000], choices=sorted(CASES))
+    parser.add_argument("--develop", type=float, default=40.0, help="flow development time")
+    parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument("--particle-steps", type=float, default=4e6, help="per timed run (single copy)")
+    args = parser.parse_args(argv)
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    for n in args.cases:
+        single = developed_configuration(n, args.develop, n_threads=1)
+        double = doubled(single)
+        steps = max(100, int(args.particle_steps / n))
+        configs = {"single 1T": (single, 1), "double 1T": (double, 1), "double 2T": (double, 2),
+                   "single 2T": (single, 2)}
+        times = {k: [] for k in configs}
+        split = None
+        for _ in range(args.rounds):
+            for label, (state, threads) in configs.items():
+                t, s = step_time(state, threads, steps)
+                times[label].append(t)
+                if label == "double 2T":
+                    split = s
+        med = {k: float(np.median(v)) for k, v in times.items()}
+        ratio = np.array(times["double 1T"]) / np.array(times["double 2T"])
+        ratio_single = np.array(times["single 1T"]) / np.array(times["single 2T"])
+        print(f"N = {n} per copy, {steps} steps, {args.rounds} rounds; double 2T split {split}")
+        for label, v in times.items():
+            print(f"  {label:10s} median {med[label] * 1e6:7.1f} µs/step  "
+                  f"[{' '.join(f'{x * 1e6:.1f}' for x in v)}]")
+        print(f"  speed-up of 2 threads, independent halves (double 1T / double 2T): median "
+              f"{np.median(ratio):.2f} [{ratio.min():.2f}-{ratio.max():.2f}]  (ideal 2)")
+        print(f"  speed-up of 2 threads, one chute (single 1T / single 2T): median "
+              f"{np.median(ratio_single):.2f} [{ratio_single.min():.2f}-{ratio_single.max():.2f}]")
+    print("cost of a parallel region (two chunks of pure arithmetic)")
+    region_overhead(args.rounds)
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -10,9 +10,13 @@ torques and histories. Chunk ``c`` of ``n_threads`` owns a contiguous range of p
 (their list rows and their integration) and its own force/torque buffer; the buffers are
 summed in chunk order, so results are bit-for-bit deterministic for a given thread count
 (they differ in the last bits between thread counts). With one thread a non-parallel build
-of the same driver is used, so no parallel region is entered. With several threads there
-are two parallel regions per step (forces; then force reduction + second half kick + next
-first half kick + drift).
+of the same driver is used, so no parallel region is entered. With several threads the
+threads stay in one parallel region from one list rebuild to the next (``_run_persistent``)
+and meet at spin barriers (:mod:`dem_reference.sync`) twice per step: after the forces and
+after force reduction + second half kick + next first half kick + drift. A parallel region
+costs ≈ 2 µs to start and join on these machines, a barrier ≈ 0.25 µs. If the threads do
+not all start (one numba thread, nested parallelism), nothing is done and the run falls
+back to two parallel regions per step (``_driver``), which gives the same bits.
 
 With several threads the particles are also renumbered by height every
 ``renumber_interval`` steps (default 5000, at step counts that are multiples of it, so a run
@@ -50,6 +54,7 @@ from .partition import (
     build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace,
 )
 from .snapshot import Contacts, Snapshot, SnapshotView
+from .sync import SYNC_SIZE, barrier, handshake
 from .space import validate_box, wrap
 
 __all__ = ["DEMSystem", "SimulationBlowUpError"]
@@ -66,6 +71,11 @@ DEFAULT_RENUMBER_INTERVAL = 5000
 # to split the particles into work chunks of equal cost; measured: the two chunks of the
 # developed N = 2000 and 6000 benchmark chutes take equal times (±3 %) for 5 (±15 % for 10).
 CONTACT_COST_IN_LIST_ENTRIES = 5.0
+# With several threads the threads stay in one parallel region between list rebuilds and
+# meet at spin barriers (``_run_persistent``); a thread waits this many spins (~0.1 s) for the
+# others at the start of a run before the run falls back to two parallel regions per step.
+USE_PERSISTENT_REGION = True
+HANDSHAKE_SPINS = 1 << 25
 # Empty outputs for the snapshot fast path, which skips torques and energies (no allocation per call).
 _NO_TORQUES = np.empty((0, 3))
 _NO_ENERGIES = np.empty(0)
@@ -422,6 +432,121 @@ _run_serial = _compile_driver("_run_serial", False)
 _run_parallel = _compile_driver("_run_parallel", True)
 
 
+# What _chunk_steps reports: the run stopped (last step, overlap or blow-up), the lists must
+# be rebuilt before the next step, or the threads did not all start (nothing was done).
+_STOPPED, _REBUILD, _NOT_CONCURRENT = 0, 1, 2
+
+
+@njit(cache=True)
+def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
+                 fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last, fbuf, tbuf, sel, selb, scratch, gx, gy, gz, mass,
+                 hm, hi_, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, half_skin_sq, min_rsq_allowed,
+                 row_split, dmax, ok, min_rsq, sync, max_spins):
+    """Chunk c's share of up to ``n_max`` steps from ``step0``, every chunk on its own thread
+    in one parallel region, the threads meeting at spin barriers where ``_driver`` ends a
+    parallel region: after the force pass and after the integration.
+
+    The arithmetic and its order are exactly ``_driver``'s (the same kernels on the same
+    chunks), so results are bit-identical to it. Every thread takes the same decisions from
+    the shared per-chunk ``dmax``, ``ok`` and ``min_rsq``, read between two barriers. With
+    ``first``, the run's first half kick and drift come first. Returns (steps done, one of
+    _STOPPED, _REBUILD, _NOT_CONCURRENT); the last if the threads did not all arrive within
+    ``max_spins`` (then nothing was changed).
+    """
+    n_chunks = fbuf.shape[0]
+    if not handshake(sync, n_chunks, max_spins):
+        return 0, _NOT_CONCURRENT
+    lo = row_split[c]
+    hi = row_split[c + 1]
+    generation = 0
+    if first:  # (after a rebuild, dmax still holds the displacements that called for it)
+        dmax[c], ok[c] = half_kick_and_drift(lo, hi, x, v, w, f, tq, ref, hm, hi_, dt)
+        generation = barrier(sync, n_chunks, generation)
+        if not _every(ok):
+            return 0, _STOPPED
+        if _largest(dmax) > half_skin_sq:
+            return 0, _REBUILD
+    for k in range(n_max):
+        min_rsq[c] = _chunk_forces(
+            c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
+            fb_shift, fb_hist, fb_last, sel, selb, scratch, fbuf[c], tbuf[c], step0 + k + 1, kn, kt, dn_ff, dt_ff,
+            dn_fb, dt_fb, mu, diameter, dt,
+        )
+        generation = barrier(sync, n_chunks, generation)
+        more = k + 1 < n_max and _smallest(min_rsq) >= min_rsq_allowed
+        dmax[c], ok[c] = _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more)
+        generation = barrier(sync, n_chunks, generation)
+        if not more or not _every(ok):
+            return k + 1, _STOPPED
+        if _largest(dmax) > half_skin_sq:
+            return k + 1, _REBUILD
+    return n_max, _STOPPED
+
+
+@njit(cache=True, parallel=True)
+def _run_persistent(
+    n_steps, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
+    fb_shift, fb_hist, fb_last, fbuf, tbuf, gx, gy, gz, mass, inertia, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
+    diameter, dt, lx, ly, cutoff, half_skin_sq, min_rsq_allowed, row_split, sync, max_spins,
+):
+    """``_driver``'s parallel build with one parallel region per list rebuild instead of two
+    per step (``_chunk_steps``); same arguments plus ``sync`` (SYNC_SIZE int64 scratch) and
+    ``max_spins`` (the start-up handshake's patience), same returns, bit-identical results.
+    Status 3: the threads did not run concurrently and nothing was done (use ``_driver``).
+    """
+    n_chunks = fbuf.shape[0]
+    hm = 0.5 * dt / mass
+    hi_ = 0.5 * dt / inertia
+    sel = np.empty(ff_j.shape[0], dtype=np.int64)
+    selb = np.empty(fb_j.shape[0], dtype=np.int64)
+    scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
+    status = 0
+    steps_done = 0
+    n_rebuilds = 0
+    worst = 0.0
+    dmax = np.zeros(n_chunks)
+    ok = np.ones(n_chunks, dtype=np.bool_)
+    min_rsq = np.full(n_chunks, np.inf)
+    done = np.zeros(n_chunks, dtype=np.int64)
+    code = np.zeros(n_chunks, dtype=np.int64)
+    first = True
+    patience = max_spins
+    while steps_done < n_steps:
+        sync[:] = 0
+        for c in prange(n_chunks):
+            done[c], code[c] = _chunk_steps(
+                c, first, n_steps - steps_done, step0 + steps_done, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j,
+                ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last, fbuf, tbuf, sel, selb,
+                scratch[c], gx, gy, gz, mass, hm, hi_, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt,
+                half_skin_sq, min_rsq_allowed, row_split, dmax, ok, min_rsq, sync, patience,
+            )
+        if code[0] == _NOT_CONCURRENT:
+            status = 3  # only possible at the first region: concurrency, once shown, stays
+            break
+        first = False
+        patience = 1 << 62  # the threads have met: later regions wait for them without bound
+        steps_done += done[0]
+        if _smallest(min_rsq) < min_rsq_allowed:
+            status = 1
+            worst = diameter - math.sqrt(_smallest(min_rsq))
+            break
+        if not _every(ok):
+            status = 2
+            break
+        if code[0] == _STOPPED:
+            break
+        (ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
+         fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last) = _rebuild(
+            x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
+            lx, ly, cutoff, step0 + steps_done,
+        )
+        sel = np.empty(ff_j.shape[0], dtype=np.int64)
+        selb = np.empty(fb_j.shape[0], dtype=np.int64)
+        n_rebuilds += 1
+    return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
+            fb_j, fb_shift, fb_hist, fb_last)
+
+
 @njit(cache=True)
 def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist, fb_last,
                    stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt):
@@ -702,6 +827,8 @@ class DEMSystem:
         )
         self._f = np.zeros((n, 3))
         self._tq = np.zeros((n, 3))
+        self._persistent = USE_PERSISTENT_REGION  # False after a failed start-up handshake
+        self._sync = np.zeros(SYNC_SIZE, dtype=np.int64)
         self._fbuf = np.zeros((self.n_threads, n, 3))
         self._tbuf = np.zeros((self.n_threads, n, 3))
         self.step_count = 0
@@ -877,7 +1004,14 @@ class DEMSystem:
             previous = numba.get_num_threads()
             numba.set_num_threads(self.n_threads)
             try:
-                out = _run_parallel(*args)
+                out = None
+                if self._persistent:
+                    out = _run_persistent(*args, self._sync, HANDSHAKE_SPINS)
+                    if out[0] == 3:  # threads not concurrent (e.g. nested parallelism): nothing done
+                        self._persistent = False
+                        out = None
+                if out is None:
+                    out = _run_parallel(*args)
             finally:
                 numba.set_num_threads(previous)
         status, steps_done, n_rebuilds, worst = out[:4]

@@ -1,0 +1,133 @@
+"""Threads in one parallel region (spin barriers, ``dem_reference.sync``) against the
+two-regions-per-step driver: same bits, same stops, a safe fall-back."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+from numba import njit, prange
+
+from dem_reference import sync
+from dem_reference import system as engine
+from dem_reference.params import ContactParams
+from dem_reference.system import DEMSystem, SimulationBlowUpError
+
+two_threads = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 numba threads")
+
+
+def _lattice(seed=7):
+    """1600 particles on a loose lattice over a flat base, random velocities: many contacts
+    and list rebuilds within a few hundred steps."""
+    rng = np.random.default_rng(seed)
+    gx, gy, gz = np.meshgrid(np.arange(10) * 1.05, np.arange(10) * 1.05, 1.0 + np.arange(16) * 1.05, indexing="ij")
+    x = np.column_stack([gx.ravel(), gy.ravel(), gz.ravel()])
+    bx, by = np.meshgrid(np.arange(10) * 1.05, np.arange(10) * 1.05)
+    xb = np.column_stack([bx.ravel(), by.ravel(), np.zeros(bx.size)])
+    return x, xb, (10.5, 10.5), rng.normal(size=x.shape) * 2.0
+
+
+@njit(parallel=True)
+def _exchange(data, seen, rounds, sync_array):
+    """Each thread publishes its round number, meets the other, reads the other's."""
+    for c in prange(2):
+        if not sync.handshake(sync_array, 2, 1 << 40):
+            seen[c] = -1
+            continue
+        generation = 0
+        wrong = 0
+        for r in range(1, rounds + 1):
+            data[8 * c] = r
+            generation = sync.barrier(sync_array, 2, generation)
+            wrong += data[8 * (1 - c)] != r
+            generation = sync.barrier(sync_array, 2, generation)
+        seen[c] = wrong
+
+
+@njit
+def _serial_handshakes(sync_array, max_spins):
+    """Two 'threads' that run one after the other (what a single numba thread does)."""
+    return sync.handshake(sync_array, 2, max_spins), sync.handshake(sync_array, 2, max_spins)
+
+
+@two_threads
+def test_barrier_makes_each_threads_writes_visible_to_the_other():
+    data = np.zeros(16, dtype=np.int64)
+    seen = np.zeros(2, dtype=np.int64)
+    sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
+    previous = numba.get_num_threads()
+    numba.set_num_threads(2)
+    try:
+        _exchange(data, seen, 20000, sync_array)
+    finally:
+        numba.set_num_threads(previous)
+    assert seen.tolist() == [0, 0]  # met, and never read a stale value
+    assert sync_array[sync.GENERATION] == 40000 and sync_array[sync.ARRIVALS] == 0
+
+
+def test_handshake_of_threads_that_cannot_meet_is_cancelled_for_all():
+    sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
+    first, second = _serial_handshakes(sync_array, 1000)
+    assert not first and not second  # the late arrival sees the cancellation too
+    assert sync_array[sync.HANDSHAKE] < 0
+
+
+def _states_equal(a, b):
+    sa, sb = a.get_state(), b.get_state()
+    assert set(sa) == set(sb)
+    for k in sa:
+        assert np.array_equal(sa[k], sb[k]), k
+
+
+@two_threads
+@pytest.mark.parametrize("renumber_interval", [0, 97])
+def test_one_region_per_rebuild_is_bit_identical_to_two_regions_per_step(renumber_interval):
+    x, xb, box, v = _lattice()
+    kw = dict(velocities=5.0 * v, n_threads=2, renumber_interval=renumber_interval)
+    one, two = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), **kw), DEMSystem(x, xb, box, (0.4, 0.0, -0.9), **kw)
+    two._persistent = False
+    for steps in (1, 25, 140, 333):  # list rebuilds (and renumberings) inside and between calls
+        one.run(steps)
+        two.run(steps)
+    assert one._persistent  # the one-region path ran (its threads met)
+    assert one.n_rebuilds == two.n_rebuilds >= 4
+    _states_equal(one, two)
+
+
+@two_threads
+def test_blow_up_stops_at_the_same_step_in_one_region():
+    x, xb, box, v = _lattice()
+    p = ContactParams()
+    systems = []
+    for persistent in (True, False):
+        # Δt = t_c/2: unstable spring integration, overlaps grow until the guard stops the run
+        s = DEMSystem(x, xb, box, (0.0, 0.0, -1.0), params=p, velocities=v,
+                      time_step=0.5 * p.collision_time(), n_threads=2)
+        s._persistent = persistent
+        with pytest.raises(SimulationBlowUpError, match="overlap|non-finite"):
+            s.run(100000)
+        systems.append(s)
+    assert 0 < systems[0].step_count == systems[1].step_count < 100000
+    _states_equal(*systems)
+
+
+@two_threads
+def test_threads_that_do_not_meet_fall_back_with_nothing_lost(monkeypatch):
+    """One numba thread for two chunks: the one-region start-up handshake times out, nothing
+    has been changed, and the run continues with two regions per step — same bits."""
+    x, xb, box, v = _lattice()
+    reference = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), velocities=v, n_threads=2)
+    reference._persistent = False
+    reference.run(300)
+    system = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), velocities=v, n_threads=2)
+    previous = numba.get_num_threads()
+    numba.set_num_threads(1)
+    monkeypatch.setattr(numba, "set_num_threads", lambda n: None)  # keep the chunks on one thread
+    monkeypatch.setattr(engine, "HANDSHAKE_SPINS", 1000)
+    try:
+        system.run(300)
+    finally:
+        monkeypatch.undo()
+        numba.set_num_threads(previous)
+    assert not system._persistent
+    _states_equal(system, reference)

@@ -31,7 +31,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 __all__ = ["ARRIVALS", "GENERATION", "HANDSHAKE", "SYNC_SIZE", "atomic_add", "atomic_load",
-           "atomic_compare_exchange", "spin_pause", "barrier", "handshake"]
+           "atomic_compare_exchange", "spin_pause", "yield_core", "barrier", "handshake"]
 
 ARRIVALS, GENERATION, HANDSHAKE = 0, 8, 16
 SYNC_SIZE = 24
@@ -89,6 +89,10 @@ def atomic_compare_exchange(typingctx, array, index, expected, desired):
 
 
 _X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
+_POSIX = platform.system() in ("Linux", "Darwin", "FreeBSD")
+#: Pauses a waiting thread spins before it starts yielding its core (≈ 10–50 µs: far longer
+#: than the waits of a balanced step, far shorter than a scheduler time slice).
+SPINS_BEFORE_YIELD = 1000
 
 
 @intrinsic
@@ -105,6 +109,31 @@ def spin_pause(typingctx):
         return context.get_dummy_value()
 
     return types.void(), codegen
+
+
+@intrinsic
+def yield_core(typingctx):
+    """``sched_yield()`` (POSIX; nothing elsewhere): with more runnable threads than cores,
+    a waiting thread gives its core to the thread it waits for instead of spinning through
+    its time slice (two 2-thread runs on 2 cores: ≈ 30× slower steps without it)."""
+
+    def codegen(context, builder, signature, args):
+        if _POSIX:
+            function = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(32), []),
+                                                      "sched_yield")
+            builder.call(function, [])
+        return context.get_dummy_value()
+
+    return types.void(), codegen
+
+
+@njit(cache=True)
+def _wait(spins):
+    """One turn of a wait loop: pause, and yield the core once the wait is long."""
+    spin_pause()
+    if spins > SPINS_BEFORE_YIELD:
+        yield_core()
+    return spins + 1
 
 
 @njit(cache=True)
@@ -124,8 +153,7 @@ def handshake(sync, n_threads, max_spins):
             return True
         if arrived < 0:
             return False  # cancelled by another thread
-        spin_pause()
-        spins += 1
+        spins = _wait(spins)
         if spins > max_spins and atomic_compare_exchange(sync, HANDSHAKE, arrived, _CANCELLED):
             return False  # (if the exchange failed, someone arrived meanwhile: look again)
 
@@ -138,6 +166,7 @@ def barrier(sync, n_threads, generation):
         atomic_add(sync, ARRIVALS, -n_threads)  # last to arrive: reset, then release the others
         atomic_add(sync, GENERATION, 1)
     else:
+        spins = 0
         while atomic_load(sync, GENERATION) == generation:
-            spin_pause()
+            spins = _wait(spins)
     return generation + 1

@@ -72,10 +72,11 @@ DEFAULT_RENUMBER_INTERVAL = 5000
 # developed N = 2000 and 6000 benchmark chutes take equal times (±3 %) for 5 (±15 % for 10).
 CONTACT_COST_IN_LIST_ENTRIES = 5.0
 # With several threads the threads stay in one parallel region between list rebuilds and
-# meet at spin barriers (``_run_persistent``); a thread waits this many spins (~0.1 s) for the
-# others at the start of a run before the run falls back to two parallel regions per step.
+# meet at spin barriers (``_run_persistent``); a thread waits this many turns of the wait
+# loop (≈ 50 µs of pauses, then yields of its core: ≈ 0.1 s in all) for the others at the
+# start of a run before the run falls back to two parallel regions per step.
 USE_PERSISTENT_REGION = True
-HANDSHAKE_SPINS = 1 << 25
+HANDSHAKE_SPINS = 1 << 17
 # Empty outputs for the snapshot fast path, which skips torques and energies (no allocation per call).
 _NO_TORQUES = np.empty((0, 3))
 _NO_ENERGIES = np.empty(0)

@@ -67,7 +67,8 @@ def test_barrier_makes_each_threads_writes_visible_to_the_other():
 
 def test_handshake_of_threads_that_cannot_meet_is_cancelled_for_all():
     sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
-    first, second = _serial_handshakes(sync_array, 1000)
+    # long enough to pass from pausing to yielding the core before it gives up
+    first, second = _serial_handshakes(sync_array, 3 * sync.SPINS_BEFORE_YIELD)
     assert not first and not second  # the late arrival sees the cancellation too
     assert sync_array[sync.HANDSHAKE] < 0
 

@@ -18,13 +18,20 @@ Then the cost of one parallel region itself: a ``prange`` over two chunks of pur
 (a dependent chain, no memory traffic) of T µs each, against the same work on one thread;
 speed-up S = 2T / (T + o) gives the per-region overhead o = T (2/S − 1).
 
+With ``--oversubscribed`` it instead starts two processes at once, each running the chute
+on two threads (four threads on the two cores), first with the threads in one parallel
+region per rebuild (the default), then with two parallel regions per step, and prints each
+process's time per step.
+
     python benchmarks/two_thread_ceiling.py --cases 600 2000 --rounds 9
+    python benchmarks/two_thread_ceiling.py --oversubscribed --cases 2000
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 
@@ -50,12 +57,14 @@ def doubled(state: dict) -> dict:
     return out
 
 
-def step_time(state: dict, n_threads: int, steps: int) -> tuple[float, list[int]]:
-    """Wall time per step [s] of ``steps`` steps (after one compiled warm-up step)."""
+def step_time(state: dict, n_threads: int, steps: int, persistent: bool = True) -> tuple[float, list[int]]:
+    """Wall time per step [s] of ``steps`` steps (after one compiled warm-up step);
+    ``persistent=False``: two parallel regions per step instead of one per rebuild."""
     system = DEMSystem(state["flow_positions"], state["base_positions"], tuple(state["box"]),
                        ChuteParams(theta_deg=THETA_DEG).gravity, time_step=float(state["time_step"]),
                        velocities=state["flow_velocities"], angular_velocities=state["flow_angular_velocities"],
                        n_threads=n_threads, renumber_interval=None if n_threads == 1 else 10**9)
+    system._persistent = persistent
     system.run(1)  # renumbers by height (two threads) and compiles
     t0 = time.perf_counter()
     system.run(steps)
@@ -105,14 +114,39 @@ def region_overhead(rounds: int) -> None:
               f"[{min(speedups):.2f}-{max(speedups):.2f}], overhead per region {t * (2 / s - 1) * 1e6:.2f} µs")
 
 
+def oversubscribed(n: int, develop: float, steps: int) -> None:
+    """Two processes at once, each on two threads; per process µs per step."""
+    developed_configuration(n, develop, n_threads=1)  # cached before the processes start
+    for persistent in (True, False):
+        command = [sys.executable, os.path.abspath(__file__), "--child", str(n), str(develop), str(steps),
+                   str(int(persistent))]
+        children = [subprocess.Popen(command, stdout=subprocess.PIPE, text=True) for _ in range(2)]
+        times = [float(c.communicate()[0].split()[-1]) for c in children]
+        label = "one region per rebuild" if persistent else "two regions per step"
+        print(f"N = {n}, two 2-thread processes at once, {label}: "
+              f"{' and '.join(f'{t * 1e6:.1f}' for t in times)} µs/step")
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--child":  # one process of --oversubscribed
+        n, develop, steps, persistent = int(argv[1]), float(argv[2]), int(argv[3]), bool(int(argv[4]))
+        t, _ = step_time(developed_configuration(n, develop, n_threads=1), 2, steps, persistent)
+        print(t)
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, nargs="+", default=[600, 2000], choices=sorted(CASES))
     parser.add_argument("--develop", type=float, default=40.0, help="flow development time")
     parser.add_argument("--rounds", type=int, default=9)
     parser.add_argument("--particle-steps", type=float, default=4e6, help="per timed run (single copy)")
+    parser.add_argument("--oversubscribed", action="store_true",
+                        help="two 2-thread processes at once (one vs two parallel regions per step)")
     args = parser.parse_args(argv)
     print(f"uptime: {os.popen('uptime').read().strip()}")
+    if args.oversubscribed:
+        for n in args.cases:
+            oversubscribed(n, args.develop, max(100, int(args.particle_steps / n)))
+        return 0
     for n in args.cases:
         single = developed_configuration(n, args.develop, n_threads=1)
         double = doubled(single)

@@ -115,7 +115,7 @@ def spin_pause(typingctx):
 def yield_core(typingctx):
     """``sched_yield()`` (POSIX; nothing elsewhere): with more runnable threads than cores,
     a waiting thread gives its core to the thread it waits for instead of spinning through
-    its time slice (two 2-thread runs on 2 cores: ≈ 30× slower steps without it)."""
+    its time slice (``benchmarks/two_thread_ceiling.py --oversubscribed``)."""
 
     def codegen(context, builder, signature, args):
         if _POSIX:

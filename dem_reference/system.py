@@ -362,6 +362,15 @@ def _every(a):
     return True
 
 
+@njit(cache=True)
+def _driver_scratch(n_chunks, n_flow_entries, n_base_entries):
+    """A driver's work arrays: selections of both lists, per-chunk law scratch, and the
+    per-chunk max displacement², all-finite flag and min r² (start: 0, True, inf)."""
+    return (np.empty(n_flow_entries, dtype=np.int64), np.empty(n_base_entries, dtype=np.int64),
+            np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK)), np.zeros(n_chunks), np.ones(n_chunks, dtype=np.bool_),
+            np.full(n_chunks, np.inf))
+
+
 def _driver(
     n_steps, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
     fb_shift, fb_hist, fb_last, fbuf, tbuf, gx, gy, gz, mass, inertia, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu,
@@ -375,16 +384,11 @@ def _driver(
     n_chunks = fbuf.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    sel = np.empty(ff_j.shape[0], dtype=np.int64)
-    selb = np.empty(fb_j.shape[0], dtype=np.int64)
-    scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
+    sel, selb, scratch, dmax, ok, min_rsq = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
     status = 0
     steps_done = 0
     n_rebuilds = 0
     worst = 0.0
-    dmax = np.zeros(n_chunks)
-    ok = np.ones(n_chunks, dtype=np.bool_)
-    min_rsq = np.full(n_chunks, np.inf)
     if n_steps > 0:
         for c in prange(n_chunks):
             dmax[c], ok[c] = half_kick_and_drift(row_split[c], row_split[c + 1], x, v, w, f, tq, ref, hm, hi_, dt)
@@ -505,16 +509,11 @@ def _run_persistent(
     n_chunks = fbuf.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    sel = np.empty(ff_j.shape[0], dtype=np.int64)
-    selb = np.empty(fb_j.shape[0], dtype=np.int64)
-    scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
+    sel, selb, scratch, dmax, ok, min_rsq = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
     status = 0
     steps_done = 0
     n_rebuilds = 0
     worst = 0.0
-    dmax = np.zeros(n_chunks)
-    ok = np.ones(n_chunks, dtype=np.bool_)
-    min_rsq = np.full(n_chunks, np.inf)
     done = np.zeros(n_chunks, dtype=np.int64)
     code = np.zeros(n_chunks, dtype=np.int64)
     first = True

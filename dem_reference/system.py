@@ -114,37 +114,6 @@ def _select(p_lo, p_hi, x, partner, ii, jj, shift, sel, d2):
 
 
 @njit(cache=True)
-def _gather_pair(scratch, c, x, v, w, partner, shift, i, j, p, is_base, hist, alive):
-    """Scratch column c of :func:`~dem_reference.contact.contact_block`: del = r_i − r_j (with
-    the entry's periodic shift), v_i − v_j, (ω_i + ω_j)/2 (a base partner is at rest) and
-    the history of entry p (zero unless ``alive``). Returns |del|²."""
-    dx = x[i, 0] - partner[j, 0] + shift[p, 0]
-    dy = x[i, 1] - partner[j, 1] + shift[p, 1]
-    dz = x[i, 2] - partner[j, 2]
-    scratch[DX, c] = dx
-    scratch[DY, c] = dy
-    scratch[DZ, c] = dz
-    if is_base:
-        scratch[VX, c] = v[i, 0]
-        scratch[VY, c] = v[i, 1]
-        scratch[VZ, c] = v[i, 2]
-        scratch[WX, c] = 0.5 * w[i, 0]
-        scratch[WY, c] = 0.5 * w[i, 1]
-        scratch[WZ, c] = 0.5 * w[i, 2]
-    else:
-        scratch[VX, c] = v[i, 0] - v[j, 0]
-        scratch[VY, c] = v[i, 1] - v[j, 1]
-        scratch[VZ, c] = v[i, 2] - v[j, 2]
-        scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
-        scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
-        scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
-    scratch[HX, c] = hist[p, 0] if alive else 0.0
-    scratch[HY, c] = hist[p, 1] if alive else 0.0
-    scratch[HZ, c] = hist[p, 2] if alive else 0.0
-    return dx * dx + dy * dy + dz * dz
-
-
-@njit(cache=True)
 def _contacts_pass(s0, nc, x, v, w, partner, ii, jj, shift, hist, last, sel, scratch, fbuf, tbuf, is_base, stamp,
                    kn, kt, inv_kt, damp_n, damp_t, mu, diameter, dt):
     """Forces of the selected contacts sel[s0:s0+nc] in blocks (gather, law, scatter); returns min r²."""
@@ -153,9 +122,33 @@ def _contacts_pass(s0, nc, x, v, w, partner, ii, jj, shift, hist, last, sel, scr
         m = min(BLOCK, s0 + nc - b0)
         for c in range(m):  # gather
             p = sel[b0 + c]
+            i = ii[p]
+            j = jj[p]
+            dx = x[i, 0] - partner[j, 0] + shift[p, 0]
+            dy = x[i, 1] - partner[j, 1] + shift[p, 1]
+            dz = x[i, 2] - partner[j, 2]
+            scratch[DX, c] = dx
+            scratch[DY, c] = dy
+            scratch[DZ, c] = dz
+            min_rsq = min(min_rsq, dx * dx + dy * dy + dz * dz)
+            if is_base:
+                scratch[VX, c] = v[i, 0]
+                scratch[VY, c] = v[i, 1]
+                scratch[VZ, c] = v[i, 2]
+                scratch[WX, c] = 0.5 * w[i, 0]
+                scratch[WY, c] = 0.5 * w[i, 1]
+                scratch[WZ, c] = 0.5 * w[i, 2]
+            else:
+                scratch[VX, c] = v[i, 0] - v[j, 0]
+                scratch[VY, c] = v[i, 1] - v[j, 1]
+                scratch[VZ, c] = v[i, 2] - v[j, 2]
+                scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
+                scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
+                scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
             alive = last[p] == stamp - 1  # else: a new contact, its history starts at zero
-            min_rsq = min(min_rsq, _gather_pair(scratch, c, x, v, w, partner, shift, ii[p], jj[p], p, is_base, hist,
-                                                alive))
+            scratch[HX, c] = hist[p, 0] if alive else 0.0
+            scratch[HY, c] = hist[p, 1] if alive else 0.0
+            scratch[HZ, c] = hist[p, 2] if alive else 0.0
             last[p] = stamp
         contact_block(scratch, m, kn, kt, inv_kt, damp_n, damp_t, mu, diameter, dt)
         for c in range(m):  # scatter
@@ -608,9 +601,34 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
         nc = _select(0, jj.shape[0], x, partner, ii, jj, shift, sel, d2)
         for b0 in range(0, nc, BLOCK):
             m = min(BLOCK, nc - b0)
-            for c in range(m):  # gather; the history of the last force evaluation (zero if not touching then)
+            # the gather of _contacts_pass, written out again: through one shared helper this
+            # table took twice as long (measured; the step's pass did not change)
+            for c in range(m):  # gather
                 p = sel[b0 + c]
-                _gather_pair(scratch, c, x, v, w, partner, shift, ii[p], jj[p], p, is_base, hist, last[p] == stamp)
+                i = ii[p]
+                j = jj[p]
+                scratch[DX, c] = x[i, 0] - partner[j, 0] + shift[p, 0]
+                scratch[DY, c] = x[i, 1] - partner[j, 1] + shift[p, 1]
+                scratch[DZ, c] = x[i, 2] - partner[j, 2]
+                if is_base:
+                    scratch[VX, c] = v[i, 0]
+                    scratch[VY, c] = v[i, 1]
+                    scratch[VZ, c] = v[i, 2]
+                    scratch[WX, c] = 0.5 * w[i, 0]
+                    scratch[WY, c] = 0.5 * w[i, 1]
+                    scratch[WZ, c] = 0.5 * w[i, 2]
+                else:
+                    scratch[VX, c] = v[i, 0] - v[j, 0]
+                    scratch[VY, c] = v[i, 1] - v[j, 1]
+                    scratch[VZ, c] = v[i, 2] - v[j, 2]
+                    scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
+                    scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
+                    scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
+                # history of the last force evaluation, zero for a contact that was not touching then
+                alive = last[p] == stamp
+                scratch[HX, c] = hist[p, 0] if alive else 0.0
+                scratch[HY, c] = hist[p, 1] if alive else 0.0
+                scratch[HZ, c] = hist[p, 2] if alive else 0.0
             contact_block_evaluate(scratch, m, kn, kt, dn, dtg, mu, diameter)
             for c in range(m):  # write the table
                 p = sel[b0 + c]

@@ -16,7 +16,9 @@ perfectly independent halves (ideal 2).
 
 Then the cost of one parallel region itself: a ``prange`` over two chunks of pure arithmetic
 (a dependent chain, no memory traffic) of T µs each, against the same work on one thread;
-speed-up S = 2T / (T + o) gives the per-region overhead o = T (2/S − 1).
+speed-up S = 2T / (T + o) gives the per-region overhead o = T (2/S − 1). The same work with
+both threads in one region meeting at a :func:`dem_reference.sync.barrier` after each chunk
+(as the DEM does) gives the cost of a barrier the same way.
 
 With ``--oversubscribed`` it instead starts two processes at once, each running the chute
 on two threads (four threads on the two cores), first with the threads in one parallel
@@ -41,7 +43,7 @@ from numba import njit, prange
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from dem_vs_lammps import CASES, THETA_DEG, developed_configuration  # noqa: E402
 
-from dem_reference import DEMSystem  # noqa: E402
+from dem_reference import DEMSystem, sync  # noqa: E402
 from dem_reference.chute import ChuteParams  # noqa: E402
 
 
@@ -87,6 +89,21 @@ def _regions(a, count, length):
 
 
 @njit
+def _meet(c, a, count, length, sync_array):
+    generation = 0
+    for _ in range(count):
+        _chain(a, c, length)
+        generation = sync.barrier(sync_array, 2, generation)
+
+
+@njit(parallel=True)
+def _one_region(a, count, length, sync_array):
+    for c in prange(2):
+        if sync.handshake(sync_array, 2, 1 << 20):
+            _meet(c, a, count, length, sync_array)
+
+
+@njit
 def _serial(a, count, length):
     for _ in range(count):
         for c in range(2):
@@ -94,12 +111,15 @@ def _serial(a, count, length):
 
 
 def region_overhead(rounds: int) -> None:
-    """Two-thread speed-up of regions of pure arithmetic, and the implied cost per region."""
+    """Two-thread speed-up of regions (and of barriers in one region) of pure arithmetic,
+    and the implied cost per region (per barrier)."""
     a = np.ones(16)
+    sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
     _regions(a, 1, 1)
     _serial(a, 1, 1)
+    _one_region(a, 1, 1, sync_array)
     for length in (1000, 2500, 10000):
-        speedups, unit = [], []
+        speedups, barrier_speedups, unit = [], [], []
         count = max(100, 10**7 // length)
         for _ in range(rounds):
             t0 = time.perf_counter()
@@ -107,11 +127,18 @@ def region_overhead(rounds: int) -> None:
             t1 = time.perf_counter()
             _regions(a, count, length)
             t2 = time.perf_counter()
+            sync_array[:] = 0
+            _one_region(a, count, length, sync_array)
+            t3 = time.perf_counter()
             speedups.append((t1 - t0) / (t2 - t1))
+            barrier_speedups.append((t1 - t0) / (t3 - t2))
             unit.append((t1 - t0) / (2 * count))
-        s, t = float(np.median(speedups)), float(np.median(unit))
-        print(f"  work per thread per region {t * 1e6:6.2f} µs: speed-up median {s:.2f} "
-              f"[{min(speedups):.2f}-{max(speedups):.2f}], overhead per region {t * (2 / s - 1) * 1e6:.2f} µs")
+        t = float(np.median(unit))
+        s, b = float(np.median(speedups)), float(np.median(barrier_speedups))
+        print(f"  work per thread {t * 1e6:6.2f} µs: regions speed-up {s:.2f} "
+              f"[{min(speedups):.2f}-{max(speedups):.2f}], {t * (2 / s - 1) * 1e6:.2f} µs per region; "
+              f"one region + barriers speed-up {b:.2f} [{min(barrier_speedups):.2f}-{max(barrier_speedups):.2f}], "
+              f"{t * (2 / b - 1) * 1e6:.2f} µs per barrier")
 
 
 def oversubscribed(n: int, develop: float, steps: int) -> None:
@@ -172,7 +199,7 @@ def main(argv=None) -> int:
               f"{np.median(ratio):.2f} [{ratio.min():.2f}-{ratio.max():.2f}]  (ideal 2)")
         print(f"  speed-up of 2 threads, one chute (single 1T / single 2T): median "
               f"{np.median(ratio_single):.2f} [{ratio_single.min():.2f}-{ratio_single.max():.2f}]")
-    print("cost of a parallel region (two chunks of pure arithmetic)")
+    print("cost of a parallel region and of a barrier (two chunks of pure arithmetic)")
     region_overhead(args.rounds)
     print(f"uptime: {os.popen('uptime').read().strip()}")
     return 0

@@ -3,8 +3,8 @@
 Why: on these machines a numba parallel region (``prange``) costs ≈ 2 µs to start and join
 (``benchmarks/two_thread_ceiling.py``) — two per step of a small chute is a sixth of its
 step time. Threads that stay in one region and meet at a spin barrier instead pay
-≈ 0.25 µs per synchronisation. numba has no CPU atomics, so the three used here are LLVM
-instructions emitted by intrinsics on an ``int64`` array element: ``atomicrmw add``
+≈ 0.4–0.8 µs per synchronisation, waiting for the slower thread included (same script).
+numba has no CPU atomics, so the three used here are LLVM instructions emitted by intrinsics on an ``int64`` array element: ``atomicrmw add``
 (sequentially consistent: it publishes every earlier store of the arriving thread),
 ``load atomic`` with acquire ordering (what a waiting thread sees, it sees with everything
 written before the release), and ``cmpxchg``.

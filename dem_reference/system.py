@@ -14,9 +14,10 @@ of the same driver is used, so no parallel region is entered. With several threa
 threads stay in one parallel region from one list rebuild to the next (``_run_persistent``)
 and meet at spin barriers (:mod:`dem_reference.sync`) twice per step: after the forces and
 after force reduction + second half kick + next first half kick + drift. A parallel region
-costs ≈ 2 µs to start and join on these machines, a barrier ≈ 0.25 µs. If the threads do
-not all start (one numba thread, nested parallelism), nothing is done and the run falls
-back to two parallel regions per step (``_driver``), which gives the same bits.
+costs ≈ 2 µs to start and join on these machines, a barrier ≈ 0.4–0.8 µs
+(``benchmarks/two_thread_ceiling.py``). If the threads do not all start (one numba thread,
+nested parallelism), nothing is done and the run falls back to two parallel regions per
+step (``_driver``), which gives the same bits.
 
 With several threads the particles are also renumbered by height every
 ``renumber_interval`` steps (default 5000, at step counts that are multiples of it, so a run

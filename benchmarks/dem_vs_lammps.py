@@ -134,9 +134,10 @@ def time_ours(state: dict, steps: int, n_threads: int, repeats: int,
 def _repeat_chunk_forces(k, c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl,
                          sel, selb, scratch, fbuf, tbuf, stamp, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt):
     """``k`` force passes of work chunk ``c`` (the engine's kernel, for timing)."""
+    counts = np.zeros((split.shape[0] - 1, 2), dtype=np.int64)
     for q in range(k):
         engine._chunk_forces(c, split, x, v, w, base, ffo, ffi, ffj, ffs, ffh, ffl, fbo, fbi, fbj, fbs, fbh, fbl,
-                             sel, selb, scratch, fbuf, tbuf, stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt)
+                             sel, selb, scratch, fbuf, tbuf, stamp + q, kn, kt, dnf, dtf, dnb, dtb, mu, d, dt, counts)
 
 
 def _best_cpu_time(fn, *args, repeats: int, calls: int):

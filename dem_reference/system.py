@@ -81,6 +81,7 @@ HANDSHAKE_SPINS = 1 << 17
 # Empty outputs for the snapshot fast path, which skips torques and energies (no allocation per call).
 _NO_TORQUES = np.empty((0, 3))
 _NO_ENERGIES = np.empty(0)
+_NO_SEGMENTS = np.empty((0, 2), dtype=np.int64)
 
 
 class SimulationBlowUpError(RuntimeError):
@@ -178,19 +179,23 @@ def _contacts_pass(s0, nc, x, v, w, partner, ii, jj, shift, hist, last, sel, scr
 @njit(cache=True)
 def _chunk_forces(c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
                   fb_shift, fb_hist, fb_last, sel, selb, scratch, fbuf, tbuf, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb,
-                  mu, diameter, dt):
+                  mu, diameter, dt, counts):
     """Contact forces of chunk c (the list rows of particles row_split[c]:row_split[c+1]) into its
-    buffers; returns min r²."""
+    buffers; returns min r². The touching entries are left in ``sel``/``selb`` from the chunk's
+    first list entry on, their numbers in ``counts[c]`` (flow-flow, flow-base): a snapshot of
+    the state just stepped reuses this selection (``DEMSystem._snapshot_view``)."""
     d2 = diameter * diameter
     inv_kt = 1.0 / kt if kt > 0.0 else 0.0
     lo = ff_off[row_split[c]]
     hi = ff_off[row_split[c + 1]]
     nc = _select(lo, hi, x, x, ff_i, ff_j, ff_shift, sel, d2)
+    counts[c, 0] = nc
     r1 = _contacts_pass(lo, nc, x, v, w, x, ff_i, ff_j, ff_shift, ff_hist, ff_last, sel, scratch, fbuf, tbuf, False,
                         stamp, kn, kt, inv_kt, dn_ff, dt_ff, mu, diameter, dt)
     lo = fb_off[row_split[c]]
     hi = fb_off[row_split[c + 1]]
     nc = _select(lo, hi, x, base, fb_i, fb_j, fb_shift, selb, d2)
+    counts[c, 1] = nc
     r2 = _contacts_pass(lo, nc, x, v, w, base, fb_i, fb_j, fb_shift, fb_hist, fb_last, selb, scratch, fbuf, tbuf,
                         True, stamp, kn, kt, inv_kt, dn_fb, dt_fb, mu, diameter, dt)
     return min(r1, r2)
@@ -359,10 +364,11 @@ def _every(a):
 @njit(cache=True)
 def _driver_scratch(n_chunks, n_flow_entries, n_base_entries):
     """A driver's work arrays: selections of both lists, per-chunk law scratch, and the
-    per-chunk max displacement², all-finite flag and min r² (start: 0, True, inf)."""
+    per-chunk max displacement², all-finite flag and min r² (start: 0, True, inf), and the
+    per-chunk numbers of selected entries (n_chunks, 2)."""
     return (np.empty(n_flow_entries, dtype=np.int64), np.empty(n_base_entries, dtype=np.int64),
             np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK)), np.zeros(n_chunks), np.ones(n_chunks, dtype=np.bool_),
-            np.full(n_chunks, np.inf))
+            np.full(n_chunks, np.inf), np.zeros((n_chunks, 2), dtype=np.int64))
 
 
 def _driver(
@@ -378,7 +384,7 @@ def _driver(
     n_chunks = fbuf.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    sel, selb, scratch, dmax, ok, min_rsq = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
+    sel, selb, scratch, dmax, ok, min_rsq, counts = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
     status = 0
     steps_done = 0
     n_rebuilds = 0
@@ -404,7 +410,7 @@ def _driver(
             min_rsq[c] = _chunk_forces(
                 c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
                 fb_shift, fb_hist, fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff,
-                dn_fb, dt_fb, mu, diameter, dt,
+                dn_fb, dt_fb, mu, diameter, dt, counts,
             )
         # Stop after this step if an overlap is too large (the forces are then stored).
         more = step + 1 < n_steps and _smallest(min_rsq) >= min_rsq_allowed
@@ -423,7 +429,7 @@ def _driver(
     if status == 0 and not _every(ok):
         status = 2
     return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
-            fb_j, fb_shift, fb_hist, fb_last)
+            fb_j, fb_shift, fb_hist, fb_last, sel, selb, counts)
 
 
 def _compile_driver(name: str, parallel: bool):
@@ -447,7 +453,7 @@ _STOPPED, _REBUILD, _NOT_CONCURRENT = 0, 1, 2
 def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
                  fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last, fbuf, tbuf, sel, selb, scratch, gx, gy, gz, mass,
                  hm, hi_, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, half_skin_sq, min_rsq_allowed,
-                 row_split, dmax, ok, min_rsq, sync, max_spins):
+                 row_split, dmax, ok, min_rsq, counts, sync, max_spins):
     """Chunk c's share of up to ``n_max`` steps from ``step0``, every chunk on its own thread
     in one parallel region, the threads meeting at spin barriers where ``_driver`` ends a
     parallel region: after the force pass and after the integration.
@@ -476,7 +482,7 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
         min_rsq[c] = _chunk_forces(
             c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
             fb_shift, fb_hist, fb_last, sel, selb, scratch, fbuf[c], tbuf[c], step0 + k + 1, kn, kt, dn_ff, dt_ff,
-            dn_fb, dt_fb, mu, diameter, dt,
+            dn_fb, dt_fb, mu, diameter, dt, counts,
         )
         generation = barrier(sync, n_chunks, generation)
         more = k + 1 < n_max and _smallest(min_rsq) >= min_rsq_allowed
@@ -503,7 +509,7 @@ def _run_persistent(
     n_chunks = fbuf.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    sel, selb, scratch, dmax, ok, min_rsq = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
+    sel, selb, scratch, dmax, ok, min_rsq, counts = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
     status = 0
     steps_done = 0
     n_rebuilds = 0
@@ -519,7 +525,7 @@ def _run_persistent(
                 c, first, n_steps - steps_done, step0 + steps_done, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j,
                 ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last, fbuf, tbuf, sel, selb,
                 scratch[c], gx, gy, gz, mass, hm, hi_, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt,
-                half_skin_sq, min_rsq_allowed, row_split, dmax, ok, min_rsq, sync, patience,
+                half_skin_sq, min_rsq_allowed, row_split, dmax, ok, min_rsq, counts, sync, patience,
             )
         if code[0] == _NOT_CONCURRENT:
             status = 3  # only possible at the first region: concurrency, once shown, stays
@@ -545,7 +551,7 @@ def _run_persistent(
         selb = np.empty(fb_j.shape[0], dtype=np.int64)
         n_rebuilds += 1
     return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
-            fb_j, fb_shift, fb_hist, fb_last)
+            fb_j, fb_shift, fb_hist, fb_last, sel, selb, counts)
 
 
 @njit(cache=True)
@@ -568,14 +574,15 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
     energy = np.empty(m)
     _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
                         fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, sel,
-                        np.empty((N_SCRATCH_ROWS, BLOCK)), ci, cj, cb, force, branch, point, True, torque, energy)
+                        np.empty((N_SCRATCH_ROWS, BLOCK)), ci, cj, cb, force, branch, point, True, torque, energy,
+                        sel, sel, _NO_SEGMENTS, _NO_SEGMENTS)
     return ci, cj, cb, force, branch, point, energy, torque
 
 
 @njit(cache=True)
 def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
                         fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, sel, scratch, ci, cj, cb,
-                        force, branch, point, with_extras, torque, energy):
+                        force, branch, point, with_extras, torque, energy, chosen_ff, chosen_fb, starts, counts):
     """The contact table of the current state into preallocated buffers of at least as many
     rows as list entries; returns the number M of contacts written (rows [0, M)).
 
@@ -584,9 +591,17 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
     with the SIMD form of ``contact_force(update=False)`` — the same bits, half the time of
     the scalar law at a snapshot. With ``with_extras`` also the torque on i and the elastic
     energy of each contact (``_contact_table``); without, the snapshot fast path skips them
-    (pass empty arrays)."""
+    (pass empty arrays).
+
+    ``starts`` and ``counts`` (n_chunks, 2) with n_chunks > 0: the selection is not made here
+    but taken from the last force pass, which left it at these positions and numbers of
+    ``chosen_ff`` and ``chosen_fb`` (chunk by chunk, flow-flow and flow-base; valid only for
+    the state that pass evaluated). The chunks' segments in order are what the selection
+    here would give, so the table is the same. n_chunks = 0: select here."""
     d2 = diameter * diameter
     zero = np.zeros((1, 3))
+    own_start = np.zeros((1, 2), dtype=np.int64)  # this call's selection: one segment, at 0
+    own_count = np.zeros((1, 2), dtype=np.int64)
     k = 0
     for kind in range(2):
         is_base = kind == 1
@@ -599,64 +614,71 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
         dn = dn_fb if is_base else dn_ff
         dtg = dt_fb if is_base else dt_ff
         scale = 0.5 if is_base else 1.0
-        nc = _select(0, jj.shape[0], x, partner, ii, jj, shift, sel, d2)
-        for b0 in range(0, nc, BLOCK):
-            m = min(BLOCK, nc - b0)
-            # the gather of _contacts_pass, written out again: through one shared helper this
-            # table took twice as long (measured; the step's pass did not change)
-            for c in range(m):  # gather
-                p = sel[b0 + c]
-                i = ii[p]
-                j = jj[p]
-                scratch[DX, c] = x[i, 0] - partner[j, 0] + shift[p, 0]
-                scratch[DY, c] = x[i, 1] - partner[j, 1] + shift[p, 1]
-                scratch[DZ, c] = x[i, 2] - partner[j, 2]
-                if is_base:
-                    scratch[VX, c] = v[i, 0]
-                    scratch[VY, c] = v[i, 1]
-                    scratch[VZ, c] = v[i, 2]
-                    scratch[WX, c] = 0.5 * w[i, 0]
-                    scratch[WY, c] = 0.5 * w[i, 1]
-                    scratch[WZ, c] = 0.5 * w[i, 2]
-                else:
-                    scratch[VX, c] = v[i, 0] - v[j, 0]
-                    scratch[VY, c] = v[i, 1] - v[j, 1]
-                    scratch[VZ, c] = v[i, 2] - v[j, 2]
-                    scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
-                    scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
-                    scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
-                # history of the last force evaluation, zero for a contact that was not touching then
-                alive = last[p] == stamp
-                scratch[HX, c] = hist[p, 0] if alive else 0.0
-                scratch[HY, c] = hist[p, 1] if alive else 0.0
-                scratch[HZ, c] = hist[p, 2] if alive else 0.0
-            contact_block_evaluate(scratch, m, kn, kt, dn, dtg, mu, diameter)
-            for c in range(m):  # write the table
-                p = sel[b0 + c]
-                i = ii[p]
-                dx = scratch[DX, c]
-                dy = scratch[DY, c]
-                dz = scratch[DZ, c]
-                ci[k] = i
-                cj[k] = jj[p]
-                cb[k] = is_base
-                force[k, 0] = scratch[FX, c]
-                force[k, 1] = scratch[FY, c]
-                force[k, 2] = scratch[FZ, c]
-                branch[k, 0] = scale * dx
-                branch[k, 1] = scale * dy
-                branch[k, 2] = scale * dz
-                point[k, 0] = x[i, 0] - 0.5 * dx
-                point[k, 1] = x[i, 1] - 0.5 * dy
-                point[k, 2] = x[i, 2] - 0.5 * dz
-                if with_extras:
-                    torque[k, 0] = scratch[TX, c]
-                    torque[k, 1] = scratch[TY, c]
-                    torque[k, 2] = scratch[TZ, c]
+        if counts.shape[0] == 0:
+            own_count[0, kind] = _select(0, jj.shape[0], x, partner, ii, jj, shift, sel, d2)
+            seg_start, seg_count, selected = own_start, own_count, sel
+        else:
+            seg_start, seg_count, selected = starts, counts, chosen_fb if is_base else chosen_ff
+        for segment in range(seg_count.shape[0]):
+            s0 = seg_start[segment, kind]
+            s1 = s0 + seg_count[segment, kind]
+            for b0 in range(s0, s1, BLOCK):
+                m = min(BLOCK, s1 - b0)
+                # the gather of _contacts_pass, written out again: through one shared helper this
+                # table took twice as long (measured; the step's pass did not change)
+                for c in range(m):  # gather
+                    p = selected[b0 + c]
+                    i = ii[p]
+                    j = jj[p]
+                    scratch[DX, c] = x[i, 0] - partner[j, 0] + shift[p, 0]
+                    scratch[DY, c] = x[i, 1] - partner[j, 1] + shift[p, 1]
+                    scratch[DZ, c] = x[i, 2] - partner[j, 2]
+                    if is_base:
+                        scratch[VX, c] = v[i, 0]
+                        scratch[VY, c] = v[i, 1]
+                        scratch[VZ, c] = v[i, 2]
+                        scratch[WX, c] = 0.5 * w[i, 0]
+                        scratch[WY, c] = 0.5 * w[i, 1]
+                        scratch[WZ, c] = 0.5 * w[i, 2]
+                    else:
+                        scratch[VX, c] = v[i, 0] - v[j, 0]
+                        scratch[VY, c] = v[i, 1] - v[j, 1]
+                        scratch[VZ, c] = v[i, 2] - v[j, 2]
+                        scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
+                        scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
+                        scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
+                    # history of the last force evaluation, zero for a contact that was not touching then
                     alive = last[p] == stamp
-                    energy[k] = contact_energy(dx, dy, dz, hist if alive else zero, p if alive else 0, kn, kt,
-                                               diameter)
-                k += 1
+                    scratch[HX, c] = hist[p, 0] if alive else 0.0
+                    scratch[HY, c] = hist[p, 1] if alive else 0.0
+                    scratch[HZ, c] = hist[p, 2] if alive else 0.0
+                contact_block_evaluate(scratch, m, kn, kt, dn, dtg, mu, diameter)
+                for c in range(m):  # write the table
+                    p = selected[b0 + c]
+                    i = ii[p]
+                    dx = scratch[DX, c]
+                    dy = scratch[DY, c]
+                    dz = scratch[DZ, c]
+                    ci[k] = i
+                    cj[k] = jj[p]
+                    cb[k] = is_base
+                    force[k, 0] = scratch[FX, c]
+                    force[k, 1] = scratch[FY, c]
+                    force[k, 2] = scratch[FZ, c]
+                    branch[k, 0] = scale * dx
+                    branch[k, 1] = scale * dy
+                    branch[k, 2] = scale * dz
+                    point[k, 0] = x[i, 0] - 0.5 * dx
+                    point[k, 1] = x[i, 1] - 0.5 * dy
+                    point[k, 2] = x[i, 2] - 0.5 * dz
+                    if with_extras:
+                        torque[k, 0] = scratch[TX, c]
+                        torque[k, 1] = scratch[TY, c]
+                        torque[k, 2] = scratch[TZ, c]
+                        alive = last[p] == stamp
+                        energy[k] = contact_energy(dx, dy, dz, hist if alive else zero, p if alive else 0, kn, kt,
+                                                   diameter)
+                    k += 1
     return k
 
 
@@ -831,6 +853,7 @@ class DEMSystem:
         self._f = np.zeros((n, 3))
         self._tq = np.zeros((n, 3))
         self._persistent = USE_PERSISTENT_REGION  # False after a failed start-up handshake
+        self._last_selection = None  # see _advance
         self._sync = np.zeros(SYNC_SIZE, dtype=np.int64)
         self._fbuf = np.zeros((self.n_threads, n, 3))
         self._tbuf = np.zeros((self.n_threads, n, 3))
@@ -1018,8 +1041,14 @@ class DEMSystem:
             finally:
                 numba.set_num_threads(previous)
         status, steps_done, n_rebuilds, worst = out[:4]
-        self._lists = dict(zip(_LIST_KEYS, out[4:]))
+        self._lists = dict(zip(_LIST_KEYS, out[4:16]))
         self.step_count += int(steps_done)
+        # the last force pass's selection of touching entries, valid for exactly this state
+        # (these lists, this step) and reused by ``_snapshot_view``
+        self._last_selection = None
+        if status == 0 and steps_done > 0:
+            self._last_selection = (self.step_count, self._lists, out[16], out[17], out[18],
+                                    self._selection_starts(self._row_split))
         self.n_rebuilds += int(n_rebuilds)
         if status != 0:
             t_c = p.collision_time()
@@ -1035,6 +1064,12 @@ class DEMSystem:
                 f"simulation blew up at step {self.step_count} (t = {self.time:.6g}): {what}; likely cause: "
                 f"{advice} (or overlapping initial particles / too soft contacts for the load)"
             )
+
+    def _selection_starts(self, row_split: np.ndarray) -> np.ndarray:
+        """(n_chunks, 2) first list entry of each chunk, flow-flow and flow-base: where a force
+        pass leaves the chunk's selection (``_chunk_forces``)."""
+        L = self._lists
+        return np.ascontiguousarray(np.stack([L["ff_off"][row_split[:-1]], L["fb_off"][row_split[:-1]]], axis=1))
 
     def max_overlap(self) -> float:
         """Largest overlap d − r over all touching pairs (0 if none)."""
@@ -1090,14 +1125,25 @@ class DEMSystem:
                        np.empty((rows, 3)))
             self._snapshot_buffers = buffers
             self._snapshot_scratch = (np.empty(rows, dtype=np.int64), np.empty((N_SCRATCH_ROWS, BLOCK)))
+            # read-only aliases made once: a slice of one is read-only too (≈ 0.5 µs per view saved)
+            self._snapshot_readonly = tuple(self._readonly(b) for b in buffers)
+        chosen = (pairs[0], pairs[0], _NO_SEGMENTS, _NO_SEGMENTS)  # select in the kernel
+        last = getattr(self, "_last_selection", None)
+        if last is not None and last[0] == self.step_count and last[1] is self._lists:
+            chosen = (last[2], last[3], last[5], last[4])  # the last step's: same contacts, less work
         m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
-                                *self._snapshot_scratch, *buffers, False, _NO_TORQUES, _NO_ENERGIES)
-        ci, cj, cb, force, branch, point = (self._readonly(b[:m]) for b in buffers)
+                                *self._snapshot_scratch, *buffers, False, _NO_TORQUES, _NO_ENERGIES, *chosen)
+        ci, cj, cb, force, branch, point = (b[:m] for b in self._snapshot_readonly)
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
+        state = getattr(self, "_state_readonly", None)
+        if state is None or state[0] is not self._x or state[1] is not self._v or state[2] is not self._w:
+            # (renumbering replaces the arrays)
+            state = (self._x, self._v, self._w, self._readonly(self._x), self._readonly(self._v),
+                     self._readonly(self._w))
+            self._state_readonly = state
         return SnapshotView(
-            time=self.time, positions=self._readonly(self._x), velocities=self._readonly(self._v),
-            angular_velocities=self._readonly(self._w), contacts=contacts, box=self.box, mass=self.params.mass,
-            diameter=self.params.diameter,
+            time=self.time, positions=state[3], velocities=state[4], angular_velocities=state[5], contacts=contacts,
+            box=self.box, mass=self.params.mass, diameter=self.params.diameter,
         )
 
     def energies(self) -> dict[str, float]:

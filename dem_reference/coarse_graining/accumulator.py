@@ -229,6 +229,10 @@ class CoarseGraining:
         self._grid_bins = (k_max + 1 + q * np.arange(self._z.size)).astype(np.int64)
         self._z_lo = p.z_min - (k_max + 1) * self._bin_size
         self._n_bins = int(self._grid_bins[-1] + k_max)
+        # the kernels' scalar arguments after the snapshot's arrays: particle volume (fabric),
+        # z_lo, 1 / bin size, near-horizontal segment threshold
+        self._constants = (math.pi * p.diameter**3 / 6, self._z_lo, 1.0 / self._bin_size,
+                           SMALL_SEGMENT * self._kernel.cutoff(min(p.widths)))
         if n_threads is None:
             n_threads = numba.get_num_threads()
         if (not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool)
@@ -364,7 +368,13 @@ class CoarseGraining:
 
     # ------------------------------------------------------------ accumulation
     def _check(self, snapshot):
-        p = self.params
+        if isinstance(snapshot, SnapshotView):
+            # a DEMSystem's view: contiguous arrays of the right dtypes and shapes, and the
+            # system's invariants hold — no conversions, no O(N + M) pass (per-snapshot cost)
+            self._check_frame(snapshot)
+            contacts = snapshot.contacts
+            return (snapshot.positions[:, 2].copy(), snapshot.velocities, contacts.i, contacts.j,
+                    contacts.is_base, contacts.force, contacts.branch)
         try:
             positions = np.asarray(snapshot.positions, dtype=float)
             velocities = np.asarray(snapshot.velocities, dtype=float)
@@ -394,12 +404,8 @@ class CoarseGraining:
         positions, velocities, force, branch = (np.ascontiguousarray(a) for a in
                                                 (positions, velocities, force, branch))
         is_base = np.ascontiguousarray(is_base)
-        if isinstance(snapshot, SnapshotView):
-            code, index = 0, -1  # a DEMSystem's view holds its invariants: skip the O(N + M) pass
-        else:
-            code, index = mo.check_snapshot(positions, velocities, ci, cj, is_base, force, branch,
-                                            1e-9 * max(1.0, abs(self.params.z_min),
-                                                       abs(self.params.z_max)))
+        code, index = mo.check_snapshot(positions, velocities, ci, cj, is_base, force, branch,
+                                        1e-9 * max(1.0, abs(self.params.z_min), abs(self.params.z_max)))
         if code:
             raise ValueError({
                 1: "snapshot positions/velocities contain NaN or inf (particle {index})",
@@ -410,7 +416,18 @@ class CoarseGraining:
                 5: "contacts.branch z must equal z_i - z_j for flow-flow contacts "
                    "(branch = r_i - r_j; contact {index})",
             }[code].format(index=index))
-        box = tuple(float(v) for v in getattr(snapshot, "box", p.box))
+        self._check_frame(snapshot)
+        return (np.ascontiguousarray(positions[:, 2]), velocities, ci, cj, is_base, force,
+                branch)
+
+    def _check_frame(self, snapshot) -> None:
+        """The snapshot's box, particle mass and diameter are the coarse graining's."""
+        p = self.params
+        box = getattr(snapshot, "box", p.box)
+        if box == p.box and getattr(snapshot, "mass", p.mass) == p.mass and getattr(
+                snapshot, "diameter", p.diameter) == p.diameter:
+            return  # the common case, exactly equal
+        box = tuple(float(v) for v in box)
         if len(box) != 2 or not all(math.isclose(a, b, rel_tol=1e-12)
                                     for a, b in zip(box, p.box)):
             raise ValueError(f"snapshot box {box} differs from the coarse-graining box {p.box}")
@@ -419,8 +436,6 @@ class CoarseGraining:
             if not math.isclose(value, getattr(p, name), rel_tol=1e-12):
                 raise ValueError(f"snapshot {name} {value} differs from the coarse-graining "
                                  f"{name} {getattr(p, name)}")
-        return (np.ascontiguousarray(positions[:, 2]), velocities, ci, cj, is_base, force,
-                branch)
 
     def accumulate(self, snapshot) -> None:
         """Add one snapshot to the time average (Eq 32), for all widths at once.
@@ -435,10 +450,8 @@ class CoarseGraining:
         p = self.params
         if self._charges.shape[1] != z.size:
             self._charges = np.zeros((self._slots, z.size, mo.N_FLOW_CHARGES))
-        args = (z, velocity, p.mass, ci, cj, is_base, force, branch,
-                math.pi * p.diameter**3 / 6, self._z_lo, 1.0 / self._bin_size,
-                SMALL_SEGMENT * self._kernel.cutoff(min(p.widths)), self._charges,
-                self._w, self._s, self._d2, self._g_flow, self._g_base, self._steps)
+        args = (z, velocity, p.mass, ci, cj, is_base, force, branch, *self._constants,
+                self._charges, self._w, self._s, self._d2, self._g_flow, self._g_base, self._steps)
         if self.n_threads == 1:
             mo.accumulate_snapshot_serial(*args)
         else:

@@ -43,6 +43,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..simd import add_scaled, add_values, subtract_scaled, subtract_values, take_and_clear
+
 __all__ = [
     "N_POWERS",
     "N_POWERS_W",
@@ -94,12 +96,17 @@ def _locate(z, z_lo, inv_b, nb):
 
 
 @njit(cache=True)
-def _add_moments(buffer, j, delta, values, scale, offset, count):
-    """buffer[j, m, offset + q] += scale * values[q] * δ^m for m < buffer.shape[1]."""
+def _add_moments(buffer, j, delta, values, scale, offset):
+    """buffer[j, m, offset + q] += (scale δ^m) * values[q] for m < buffer.shape[1].
+
+    ``values`` is a tuple of floats; the update of a row is one SIMD operation (``simd``),
+    bit-identical to the scalar loop.
+    """
+    n_powers, n_quantities = buffer.shape[1], buffer.shape[2]
+    row = (j * n_powers) * n_quantities + offset
     p = scale
-    for m in range(buffer.shape[1]):
-        for q in range(count):
-            buffer[j, m, offset + q] += p * values[q]
+    for m in range(n_powers):
+        add_scaled(buffer, row + m * n_quantities, p, values)
         p *= delta
 
 
@@ -133,36 +140,17 @@ def check_snapshot(positions, velocities, contact_i, contact_j, is_base, force, 
 
 
 @njit(cache=True)
-def _add_endpoint(g_moments, g_offset, steps, step_offset, j, delta, values, scale, count):
-    """Charge ``scale * values[:count]`` with kernel G at (bin j, δ)."""
-    nb = g_moments.shape[0]
-    if j >= nb:
-        return  # G(z_grid − z) = 0 at every grid point
-    if j < 0:  # G = 1 at every grid point: bin 0 lies below all grid supports
-        for q in range(count):
-            steps[0, step_offset + q] += scale * values[q]
-        return
-    # no step entry needed: the step histogram is the δ^0 moment (see ``steps`` above)
-    _add_moments(g_moments, j, delta, values, scale, g_offset, count)
-
-
-@njit(cache=True)
-def _contact_values(f, bx, by, bz, base, particle_volume, values):
-    """values[0:9] = f_a b_b, values[9:15] = 𝒱 n n (× 2 for a flow-flow pair, Eq 15)."""
-    b = (bx, by, bz)
-    for a in range(3):
-        for c in range(3):
-            values[3 * a + c] = f[a] * b[c]
+def _contact_values(fx, fy, fz, bx, by, bz, base, particle_volume):
+    """(f_a b_b (row-major a, b), 𝒱 n n (xx, yy, zz, xy, xz, yz) × 2 for a flow-flow pair,
+    Eq 15) as two tuples."""
+    stress = (fx * bx, fx * by, fx * bz, fy * bx, fy * by, fy * bz, fz * bx, fz * by, fz * bz)
     length2 = bx * bx + by * by + bz * bz
     factor = 0.0
     if length2 > 0.0:
         factor = particle_volume / length2 * (1.0 if base else 2.0)
-    values[9] = factor * bx * bx
-    values[10] = factor * by * by
-    values[11] = factor * bz * bz
-    values[12] = factor * bx * by
-    values[13] = factor * bx * bz
-    values[14] = factor * by * bz
+    fabric = (factor * bx * bx, factor * by * by, factor * bz * bz, factor * bx * by,
+              factor * bx * bz, factor * by * bz)
+    return stress, fabric
 
 
 @njit(cache=True)
@@ -174,96 +162,63 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
     the fabric charge of the particle end of base contacts; their other charges, the
     traction and near-horizontal segments are deposited directly."""
     nb = w_moments.shape[0]
-    values = np.empty(15)
+    n_charges = charges.shape[1]
     for k in range(start, stop):
         i = contact_i[k]
         zi = z[i]
         bx, by, bz = branch[k, 0], branch[k, 1], branch[k, 2]
         base = is_base[k]
         if not base and abs(bz) >= small_segment:
-            # the common case, written out in scalars (it dominates the cost)
+            # the common case: 15 charges −Q/z_ij on particle i and +Q/z_ij on j
             j = contact_j[k]
             inverse = 1.0 / bz
             fx, fy, fz = force[k, 0] * inverse, force[k, 1] * inverse, force[k, 2] * inverse
             length2 = bx * bx + by * by + bz * bz
             fab = 2.0 * particle_volume * inverse / length2 if length2 > 0.0 else 0.0
-            ri = charges[i]
-            rj = charges[j]
-            v = fx * bx
-            ri[0] -= v
-            rj[0] += v
-            v = fx * by
-            ri[1] -= v
-            rj[1] += v
-            v = fx * bz
-            ri[2] -= v
-            rj[2] += v
-            v = fy * bx
-            ri[3] -= v
-            rj[3] += v
-            v = fy * by
-            ri[4] -= v
-            rj[4] += v
-            v = fy * bz
-            ri[5] -= v
-            rj[5] += v
-            v = fz * bx
-            ri[6] -= v
-            rj[6] += v
-            v = fz * by
-            ri[7] -= v
-            rj[7] += v
-            v = fz * bz
-            ri[8] -= v
-            rj[8] += v
-            v = fab * bx * bx
-            ri[9] -= v
-            rj[9] += v
-            v = fab * by * by
-            ri[10] -= v
-            rj[10] += v
-            v = fab * bz * bz
-            ri[11] -= v
-            rj[11] += v
-            v = fab * bx * by
-            ri[12] -= v
-            rj[12] += v
-            v = fab * bx * bz
-            ri[13] -= v
-            rj[13] += v
-            v = fab * by * bz
-            ri[14] -= v
-            rj[14] += v
+            values = (fx * bx, fx * by, fx * bz, fy * bx, fy * by, fy * bz, fz * bx, fz * by,
+                      fz * bz, fab * bx * bx, fab * by * by, fab * bz * bz, fab * bx * by,
+                      fab * bx * bz, fab * by * bz)
+            subtract_values(charges, i * n_charges, values)
+            add_values(charges, j * n_charges, values)
             continue
-        f = force[k]
-        _contact_values(f, bx, by, bz, base, particle_volume, values)
+        fx, fy, fz = force[k, 0], force[k, 1], force[k, 2]
+        stress, fabric = _contact_values(fx, fy, fz, bx, by, bz, base, particle_volume)
         offset = C_BASE if base else C_FLOW
         z_end = zi - bz  # particle j, or the contact point with the base
         if base:
             jt, dt = _locate(z_end, z_lo, inv_b, nb)
             if 0 <= jt < nb:
-                _add_moments(w_moments, jt, dt, f, 1.0, Q_TRACTION, 3)
+                _add_moments(w_moments, jt, dt, (fx, fy, fz), 1.0, Q_TRACTION)
         if abs(bz) < small_segment:
             jm, dm = _locate(zi - 0.5 * bz, z_lo, inv_b, nb)
             if 0 <= jm < nb:
-                _add_moments(s_moments, jm, dm, values, 1.0, offset, 9)
-                _add_moments(s_moments, jm, dm, values[9:], 1.0, C_FABRIC, 6)
+                _add_moments(s_moments, jm, dm, stress, 1.0, offset)
+                _add_moments(s_moments, jm, dm, fabric, 1.0, C_FABRIC)
                 scale = bz * bz / 24.0
-                _add_moments(d2_moments, jm, dm, values, scale, offset, 9)
-                _add_moments(d2_moments, jm, dm, values[9:], scale, C_FABRIC, 6)
+                _add_moments(d2_moments, jm, dm, stress, scale, offset)
+                _add_moments(d2_moments, jm, dm, fabric, scale, C_FABRIC)
             continue
         # base contact: the particle-centre end point joins the particle's other charges
         # (deposited once per particle by ``gather_particles``), the contact point is
         # deposited directly
         inverse = 1.0 / bz
-        ri = charges[i]
-        for q in range(6):
-            ri[C_FABRIC + q] -= inverse * values[9 + q]
+        subtract_scaled(charges, i * n_charges + C_FABRIC, inverse, fabric)
+        # kernel G at both ends: moments inside the binned range; below it G = 1 at every
+        # grid point (bin 0 lies below all grid supports: ``steps``); above it G = 0.
+        # Written out: a helper with these branches cost ~30 ns per call in reference
+        # counting (numba could not prune it), a quarter of a base contact
         jp, dp = _locate(zi, z_lo, inv_b, nb)
-        _add_endpoint(g_base, 0, steps, C_BASE, jp, dp, values, -inverse, 9)
+        if 0 <= jp < nb:
+            _add_moments(g_base, jp, dp, stress, -inverse, 0)
+        elif jp < 0:
+            add_scaled(steps, C_BASE, -inverse, stress)
         jp, dp = _locate(z_end, z_lo, inv_b, nb)
-        _add_endpoint(g_base, 0, steps, C_BASE, jp, dp, values, inverse, 9)
-        _add_endpoint(g_flow, C_FABRIC, steps, C_FABRIC, jp, dp, values[9:], inverse, 6)
+        if 0 <= jp < nb:
+            _add_moments(g_base, jp, dp, stress, inverse, 0)
+            _add_moments(g_flow, jp, dp, fabric, inverse, C_FABRIC)
+        elif jp < 0:
+            add_scaled(steps, C_BASE, inverse, stress)
+            add_scaled(steps, C_FABRIC, inverse, fabric)
 
 
 @njit(cache=True)
@@ -271,10 +226,9 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
                      start, stop):
     """Particles [start, stop): mass, momentum and momentum-flux moments (kernel W1) and the
     summed end-point charges of all threads (kernel G); the charges are reset to zero."""
-    nb = w_moments.shape[0]
+    nb, n_w, n_wq = w_moments.shape
     n_slots = charges.shape[0]
-    n_w = w_moments.shape[1]
-    n_g = g_flow.shape[1]
+    n_g, n_gq = g_flow.shape[1], g_flow.shape[2]
     total = np.empty(N_FLOW_CHARGES)
     powers = np.empty(max(n_w, n_g))
     for i in range(start, stop):
@@ -284,35 +238,20 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
             powers[m] = p
             p *= delta
         if 0 <= j < nb:
-            # scalars, not a scratch array: lets LLVM keep them in registers (~30 % faster)
+            # scalars and a tuple, not a scratch array: registers, one SIMD update per row
             vx, vy, vz = velocity[i, 0], velocity[i, 1], velocity[i, 2]
             mx, my, mz = mass * vx, mass * vy, mass * vz
-            fxx, fyy, fzz = mx * vx, my * vy, mz * vz
-            fxy, fxz, fyz = mx * vy, mx * vz, my * vz
-            row = w_moments[j]
+            quantities = (mass, mx, my, mz, mx * vx, my * vy, mz * vz, mx * vy, mx * vz,
+                          my * vz)
+            row = (j * n_w) * n_wq + Q_MASS
             for m in range(n_w):
-                pm = powers[m]
-                row[m, 0] += pm * mass
-                row[m, 1] += pm * mx
-                row[m, 2] += pm * my
-                row[m, 3] += pm * mz
-                row[m, 4] += pm * fxx
-                row[m, 5] += pm * fyy
-                row[m, 6] += pm * fzz
-                row[m, 7] += pm * fxy
-                row[m, 8] += pm * fxz
-                row[m, 9] += pm * fyz
-        # the end-point charges summed over the threads' slots (one slot: no inner loop,
-        # ~15 % of the deposit); 0.0 + c keeps the sum's bits those of the general loop
-        occupied = False
+                add_scaled(w_moments, row + m * n_wq, powers[m], quantities)
+        # the end-point charges summed over the threads' slots and reset (one slot: a single
+        # SIMD read; 0.0 + c keeps the bits those of the general loop's sum)
         if n_slots == 1:
-            charge = charges[0, i]
-            for q in range(N_FLOW_CHARGES):
-                acc = 0.0 + charge[q]
-                charge[q] = 0.0
-                total[q] = acc
-                occupied |= acc != 0.0
+            charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
         else:
+            occupied = False
             for q in range(N_FLOW_CHARGES):
                 acc = 0.0
                 for t in range(n_slots):
@@ -320,34 +259,17 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
                     charges[t, i, q] = 0.0
                 total[q] = acc
                 occupied |= acc != 0.0
+            charge = (total[0], total[1], total[2], total[3], total[4], total[5], total[6],
+                      total[7], total[8], total[9], total[10], total[11], total[12],
+                      total[13], total[14])
         if not occupied or j >= nb:
             continue  # nothing to deposit, or G(z_grid − z) = 0 everywhere
         if j < 0:  # G = 1 at every grid point
-            for q in range(N_FLOW_CHARGES):
-                steps[0, q] += total[q]
+            add_values(steps, 0, charge)
             continue
-        # scalars again (registers), as for the particle quantities above
-        t0, t1, t2, t3, t4 = total[0], total[1], total[2], total[3], total[4]
-        t5, t6, t7, t8, t9 = total[5], total[6], total[7], total[8], total[9]
-        t10, t11, t12, t13, t14 = total[10], total[11], total[12], total[13], total[14]
-        row = g_flow[j]
+        row = (j * n_g) * n_gq
         for m in range(n_g):
-            pm = powers[m]
-            row[m, 0] += pm * t0
-            row[m, 1] += pm * t1
-            row[m, 2] += pm * t2
-            row[m, 3] += pm * t3
-            row[m, 4] += pm * t4
-            row[m, 5] += pm * t5
-            row[m, 6] += pm * t6
-            row[m, 7] += pm * t7
-            row[m, 8] += pm * t8
-            row[m, 9] += pm * t9
-            row[m, 10] += pm * t10
-            row[m, 11] += pm * t11
-            row[m, 12] += pm * t12
-            row[m, 13] += pm * t13
-            row[m, 14] += pm * t14
+            add_scaled(g_flow, row + m * n_gq, powers[m], charge)
 
 
 @njit(cache=True)
@@ -357,19 +279,13 @@ def accumulate_fluctuations(z, fluctuation, mass, z_lo, inv_b, moments):
     ``fluctuation`` (N, 3) is v_i − V(z_i) against a reference velocity profile.
     """
     nb = moments.shape[0]
-    values = np.empty(6)
     for i in range(z.shape[0]):
         j, delta = _locate(z[i], z_lo, inv_b, nb)
         if j < 0 or j >= nb:
             continue
         ux, uy, uz = fluctuation[i, 0], fluctuation[i, 1], fluctuation[i, 2]
-        values[0] = ux * ux
-        values[1] = uy * uy
-        values[2] = uz * uz
-        values[3] = ux * uy
-        values[4] = ux * uz
-        values[5] = uy * uz
-        _add_moments(moments, j, delta, values, mass, 0, 6)
+        _add_moments(moments, j, delta, (ux * ux, uy * uy, uz * uz, ux * uy, ux * uz, uy * uz),
+                     mass, 0)
 
 
 @njit(parallel=True, cache=True)

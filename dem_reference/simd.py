@@ -27,14 +27,12 @@ __all__ = ["add_scaled", "subtract_scaled", "add_values", "subtract_values", "ta
 _DOUBLE = ir.DoubleType()
 _I64 = ir.IntType(64)
 _I32 = ir.IntType(32)
-import os as _os
-_LANES = tuple(int(v) for v in _os.environ.get("SIMD_LANES", "8,4,2,1").split(","))
 
 
 def _chunks(count: int):
     """(offset, lanes) covering ``range(count)`` with 8, 4, 2 and 1-lane pieces."""
     offset = 0
-    for lanes in _LANES:
+    for lanes in (8, 4, 2, 1):
         while count - offset >= lanes:
             yield offset, lanes
             offset += lanes

@@ -43,10 +43,11 @@ def measure(n: int, develop: float, snapshots: int, steps_per_snapshot: int) -> 
     cg = CoarseGraining(box=box, z_min=-2.0, z_max=math.ceil(height / 0.05) * 0.05, dz=0.05,
                         widths=(0.05, 1.0), theta=theta, n_threads=1)
     system.run(steps_per_snapshot)
-    cg.accumulate(system.snapshot())  # JIT warm-up, not timed
+    # JIT warm-up, not timed: copies and views (read-only arrays) are separate compilations
+    cg.accumulate(system.snapshot())
+    cg.accumulate(system._snapshot_view())
     cg.profiles()
     cg.reset()
-    system._snapshot_view()
     dem, snap, view, acc, contacts = [], [], [], [], []
     for _ in tqdm(range(snapshots), desc=f"N={n}", unit="snapshot", leave=False):
         t0 = time.perf_counter()
@@ -86,7 +87,7 @@ def main(argv=None) -> int:
           "CoarseGraining; ratios to the DEM time of the same intervals")
     print(f"{'N':>5} {'M/N':>5} {'Z':>5} | {'DEM run':>8} {'snapshot':>8} {'view':>6} {'accum':>6} | "
           f"{'ns/p DEM':>8} {'snap':>5} {'view':>5} {'acc':>5} | {'CG/DEM':>6} {'(v+CG)/DEM':>10} "
-          f"{'(s+CG)/DEM':>10} {'sum (v+CG)/DEM':>14} | profiles [ms]")
+          f"{'(s+CG)/DEM':>10} {'Σ(v+CG)/ΣDEM':>14} | profiles [ms]")
     for n in args.cases:
         r = measure(n, args.develop, args.snapshots, args.steps_per_snapshot)
         dem, snap, view, acc = (np.median(r[k]) for k in ("dem", "snapshot", "view", "accumulate"))

@@ -1,4 +1,4 @@
-"""Short SIMD updates of contiguous float64 spans, for numba kernels.
+"""Short SIMD updates of contiguous float64 spans, and a cache prefetch hint, for numba kernels.
 
 Why: numba runs no SLP vectorizer (``NUMBA_SLP_VECTORIZE=0`` by default since numba#8705,
 a miscompilation), so a fixed run of scalar updates such as ``row[q] += p * values[q]``,
@@ -20,9 +20,10 @@ from __future__ import annotations
 
 from llvmlite import ir
 from numba import types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["add_scaled", "subtract_scaled", "add_values", "subtract_values", "take_and_clear"]
+__all__ = ["add_scaled", "subtract_scaled", "add_values", "subtract_values", "take_and_clear", "prefetch"]
 
 _DOUBLE = ir.DoubleType()
 _I64 = ir.IntType(64)
@@ -157,3 +158,32 @@ def take_and_clear(typingctx, array, start, count):
         return context.make_tuple(builder, signature.return_type, [values, any_nonzero])
 
     return types.Tuple((values_type, types.boolean))(array, start, count), codegen
+
+
+
+@intrinsic
+def prefetch(typingctx, array, start, count):
+    """Hint the cache lines of ``array.flat[start:start + count]`` into the cache for writing
+    (LLVM ``prefetch``; ``prefetchw`` on x86, nothing where unsupported). A hint only: it
+    changes no value and never faults, whatever the indices."""
+    if not (isinstance(array, types.Array) and array.layout == "C" and isinstance(start, types.Integer)
+            and isinstance(count, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        itemsize = context.get_abi_sizeof(data.type.pointee)
+        start_value = context.cast(builder, args[1], signature.args[1], types.intp)
+        count_value = context.cast(builder, args[2], signature.args[2], types.intp)
+        bytes_pointer = ir.IntType(8).as_pointer()
+        first = builder.bitcast(builder.gep(data, [start_value]), bytes_pointer)
+        n_bytes = builder.mul(count_value, ir.Constant(_I64, itemsize))
+        function = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [bytes_pointer, _I32, _I32, _I32]), "llvm.prefetch.p0i8")
+        # (write, high temporal locality, data cache) for every 64-byte line of the span
+        with cgutils.for_range_slice(builder, ir.Constant(_I64, 0), n_bytes, ir.Constant(_I64, 64)) as (offset, _):
+            builder.call(function, [builder.gep(first, [offset]), ir.Constant(_I32, 1), ir.Constant(_I32, 3),
+                                    ir.Constant(_I32, 1)])
+        return context.get_dummy_value()
+
+    return types.void(array, start, count), codegen

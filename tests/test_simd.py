@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from numba import njit
 
-from dem_reference.simd import add_scaled, add_values, subtract_scaled, subtract_values, take_and_clear
+from dem_reference.simd import (add_scaled, add_values, prefetch, subtract_scaled, subtract_values,
+                                take_and_clear)
 
 LENGTHS = [1, 2, 3, 5, 7, 8, 9, 10, 13, 15, 16, 17, 24]
 
@@ -88,3 +89,17 @@ def test_the_update_rejects_what_it_cannot_address():
         kernel(np.zeros((4, 4))[:, 0], 0, 1.0, np.ones(3))  # not C-contiguous
     with pytest.raises(TypingError):
         kernel(np.zeros(4, dtype=np.float32), 0, 1.0, np.ones(3))  # not float64
+
+
+@njit
+def _prefetch_then_sum(array, start, count):
+    prefetch(array, start, count)
+    return array.sum()
+
+
+def test_prefetch_is_only_a_hint():
+    array = np.arange(100.0).reshape(10, 10)
+    before = array.copy()
+    assert _prefetch_then_sum(array, 35, 40) == before.sum()
+    assert _prefetch_then_sum(array, 95, 64) == before.sum()  # past the end: a hint never faults
+    assert np.array_equal(array, before)

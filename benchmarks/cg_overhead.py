@@ -33,15 +33,17 @@ from dem_vs_lammps import (  # noqa: E402
 from dem_reference.coarse_graining import CoarseGraining  # noqa: E402
 
 
-def measure(n: int, develop: float, snapshots: int, steps_per_snapshot: int) -> dict:
-    """Per-interval wall times [s] of run(steps), snapshot() and accumulate(), single thread."""
+def measure(n: int, develop: float, snapshots: int, steps_per_snapshot: int, dem_threads: int = 1,
+            cg_threads: int = 1) -> dict:
+    """Per-interval wall times [s] of run(steps), snapshot() and accumulate() (DEM and CG
+    threads as given)."""
     state = developed_configuration(n, develop, n_threads=1)
     box = tuple(float(v) for v in state["box"])
     theta = math.radians(THETA_DEG)
-    system = developed_system(state, n_threads=1)
+    system = developed_system(state, n_threads=dem_threads)
     height = float(system.positions[:, 2].max()) + 3.0
     cg = CoarseGraining(box=box, z_min=-2.0, z_max=math.ceil(height / 0.05) * 0.05, dz=0.05,
-                        widths=(0.05, 1.0), theta=theta, n_threads=1)
+                        widths=(0.05, 1.0), theta=theta, n_threads=cg_threads)
     system.run(steps_per_snapshot)
     # JIT warm-up, not timed: copies and views (read-only arrays) are separate compilations
     cg.accumulate(system.snapshot())
@@ -79,9 +81,11 @@ def main(argv=None) -> int:
     parser.add_argument("--develop", type=float, default=40.0, help="flow development time")
     parser.add_argument("--snapshots", type=int, default=300)
     parser.add_argument("--steps-per-snapshot", type=int, default=25)
+    parser.add_argument("--dem-threads", type=int, default=1, help="DEMSystem threads (default 1)")
+    parser.add_argument("--cg-threads", type=int, default=1, help="CoarseGraining threads (default 1)")
     args = parser.parse_args(argv)
     print(f"uptime: {os.popen('uptime').read().strip()}")
-    print(f"single thread, {args.snapshots} intervals of {args.steps_per_snapshot} steps, "
+    print(f"DEM {args.dem_threads} thread(s), CG {args.cg_threads} thread(s), {args.snapshots} intervals of {args.steps_per_snapshot} steps, "
           "widths (0.05, 1), medians [µs per interval] and [ns per particle]")
     print("snapshot(): public copy; view: DEMSystem._snapshot_view(), what run_chute hands to "
           "CoarseGraining; ratios to the DEM time of the same intervals")
@@ -89,7 +93,7 @@ def main(argv=None) -> int:
           f"{'ns/p DEM':>8} {'snap':>5} {'view':>5} {'acc':>5} | {'CG/DEM':>6} {'(v+CG)/DEM':>10} "
           f"{'(s+CG)/DEM':>10} {'Σ(v+CG)/ΣDEM':>14} | profiles [ms]")
     for n in args.cases:
-        r = measure(n, args.develop, args.snapshots, args.steps_per_snapshot)
+        r = measure(n, args.develop, args.snapshots, args.steps_per_snapshot, args.dem_threads, args.cg_threads)
         dem, snap, view, acc = (np.median(r[k]) for k in ("dem", "snapshot", "view", "accumulate"))
         total = (r["view"].sum() + r["accumulate"].sum()) / r["dem"].sum()
         print(f"{n:>5} {r['contacts_per_particle']:5.2f} {r['developed'][1]:5.2f} | "

@@ -145,8 +145,12 @@ def build_accumulators(args: argparse.Namespace, params) -> list:
     """
     from .profiles_run import make_coarse_graining
     from .snapshot_io import SnapshotWriter
+    from .system import default_thread_count
 
-    accumulators = [make_coarse_graining(params, widths=args.cg_widths, dz=args.dz)]
+    # as many coarse-graining threads as the DEM has (its ratio to the DEM stays that of one
+    # thread each, docs/performance.md); results are deterministic for that thread count
+    threads = params.n_threads if params.n_threads is not None else default_thread_count(params.n_flow)
+    accumulators = [make_coarse_graining(params, widths=args.cg_widths, dz=args.dz, n_threads=threads)]
     if args.snapshots is not None:
         if args.snapshots.exists() and not args.resume:
             raise ValueError(f"--snapshots {args.snapshots} already exists: pass --resume to continue the run "

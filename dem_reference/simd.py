@@ -23,7 +23,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["add_scaled", "subtract_scaled", "add_values", "subtract_values", "take_and_clear", "prefetch"]
+__all__ = ["add_scaled", "subtract_scaled", "add_values", "subtract_values", "take_and_clear", "take_and_add", "prefetch"]
 
 _DOUBLE = ir.DoubleType()
 _I64 = ir.IntType(64)
@@ -131,6 +131,22 @@ subtract_values = intrinsic(_plain_update(True))
 subtract_values.__doc__ = """``array.flat[start + q] -= values[q]`` for every q."""
 
 
+def _take(context, builder, array_type, array, start, k, addend):
+    """Load ``array.flat[start:start + k]``, zero it, return (addend + values, any non-zero)."""
+    base = _span(context, builder, array_type, array, start)
+    zero = ir.Constant(_DOUBLE, 0.0)
+    values = context.get_constant_undef(types.UniTuple(types.float64, k))
+    any_nonzero = ir.Constant(ir.IntType(1), 0)
+    # element-wise IR: LLVM merges the adjacent loads, stores and compares
+    for q in range(k):
+        pointer = builder.gep(base, [ir.Constant(_I64, q)])
+        value = builder.fadd(addend[q], builder.load(pointer, align=8))
+        builder.store(zero, pointer, align=8)
+        any_nonzero = builder.or_(any_nonzero, builder.fcmp_unordered("!=", value, zero))
+        values = builder.insert_value(values, value, q)
+    return values, any_nonzero
+
+
 @intrinsic
 def take_and_clear(typingctx, array, start, count):
     """``(values, any_nonzero)``: the tuple ``0.0 + array.flat[start:start + count]`` (``count``
@@ -143,22 +159,31 @@ def take_and_clear(typingctx, array, start, count):
     values_type = types.UniTuple(types.float64, k)
 
     def codegen(context, builder, signature, args):
-        base = _span(context, builder, signature.args[0], args[0],
-                     context.cast(builder, args[1], signature.args[1], types.intp))
-        zero = ir.Constant(_DOUBLE, 0.0)
-        values = context.get_constant_undef(values_type)
-        any_nonzero = ir.Constant(ir.IntType(1), 0)
-        # element-wise IR: LLVM merges the adjacent loads, stores and compares
-        for q in range(k):
-            pointer = builder.gep(base, [ir.Constant(_I64, q)])
-            value = builder.fadd(zero, builder.load(pointer, align=8))
-            builder.store(zero, pointer, align=8)
-            any_nonzero = builder.or_(any_nonzero, builder.fcmp_unordered("!=", value, zero))
-            values = builder.insert_value(values, value, q)
+        start_value = context.cast(builder, args[1], signature.args[1], types.intp)
+        values, any_nonzero = _take(context, builder, signature.args[0], args[0], start_value, k,
+                                    [ir.Constant(_DOUBLE, 0.0)] * k)
         return context.make_tuple(builder, signature.return_type, [values, any_nonzero])
 
     return types.Tuple((values_type, types.boolean))(array, start, count), codegen
 
+
+@intrinsic
+def take_and_add(typingctx, array, start, values):
+    """``(values + array.flat[start:start + k], any_nonzero)`` element-wise for a k-tuple
+    ``values`` (the next term of a running sum), whether any sum is non-zero (or NaN); the
+    span is set to zero."""
+    if not (_is_contiguous_float_array(array) and isinstance(start, types.Integer)
+            and _is_float_tuple(values)):
+        return None
+    k = len(values)
+
+    def codegen(context, builder, signature, args):
+        start_value = context.cast(builder, args[1], signature.args[1], types.intp)
+        addend = [builder.extract_value(args[2], q) for q in range(k)]
+        total, any_nonzero = _take(context, builder, signature.args[0], args[0], start_value, k, addend)
+        return context.make_tuple(builder, signature.return_type, [total, any_nonzero])
+
+    return types.Tuple((values, types.boolean))(array, start, values), codegen
 
 
 @intrinsic

@@ -249,7 +249,7 @@ def run_task(task: SweepTask) -> SweepOutcome:
     numba.set_num_threads(task.threads_per_task)  # fixes the CG slot layout and the engine
     try:
         params = dataclasses.replace(task.params, n_threads=task.threads_per_task)
-        cg = make_coarse_graining(params, widths=task.widths, dz=task.dz)
+        cg = make_coarse_graining(params, widths=task.widths, dz=task.dz, n_threads=task.threads_per_task)
         os.makedirs(task.directory, exist_ok=True)
         initial = (None if task.bagnold_velocity_scale is None else
                    bagnold_initial_configuration(params, scale=task.bagnold_velocity_scale))

@@ -432,6 +432,17 @@ def _driver(
             fb_j, fb_shift, fb_hist, fb_last, sel, selb, counts)
 
 
+def default_thread_count(n_particles: int) -> int:
+    """Threads a ``DEMSystem`` of ``n_particles`` flowing particles uses when not told: one
+    below ``AUTO_PARALLEL_MIN_PARTICLES``, else numba's current thread count.
+
+    Below ~1500 particles a second thread hardly paid when this was chosen: developed N = 600
+    chute (10 x 5), 23.6 M particle-steps/s on 2 threads against 21.8 M on one (median of
+    5 rounds, docs/performance.md); a second run uses the other core better.
+    """
+    return 1 if n_particles < AUTO_PARALLEL_MIN_PARTICLES else numba.get_num_threads()
+
+
 def _compile_driver(name: str, parallel: bool):
     # Separate function objects (own __qualname__) so the two builds get separate cache files.
     fn = types.FunctionType(_driver.__code__, _driver.__globals__, name, _driver.__defaults__, _driver.__closure__)
@@ -580,6 +591,75 @@ def _contact_table(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, 
 
 
 @njit(cache=True)
+def _table_segment(x, v, w, partner, ii, jj, shift, hist, last, selected, s0, s1, k, is_base, stamp, kn, kt, dn,
+                   dtg, mu, diameter, scratch, ci, cj, cb, force, branch, point, with_extras, torque, energy):
+    """Rows from k on of the contact table for the selected entries ``selected[s0:s1]`` of one
+    list (flow-flow, or flow-base with ``is_base``), in blocks: gather, the SIMD law
+    (``contact_block_evaluate``: the bits of ``contact_force(update=False)``), write. Returns
+    the next free row."""
+    zero = np.zeros((1, 3))
+    scale = 0.5 if is_base else 1.0
+    for b0 in range(s0, s1, BLOCK):
+        m = min(BLOCK, s1 - b0)
+        # the gather of _contacts_pass, written out again: through one shared helper this
+        # table took twice as long (measured; the step's pass did not change)
+        for c in range(m):  # gather
+            p = selected[b0 + c]
+            i = ii[p]
+            j = jj[p]
+            scratch[DX, c] = x[i, 0] - partner[j, 0] + shift[p, 0]
+            scratch[DY, c] = x[i, 1] - partner[j, 1] + shift[p, 1]
+            scratch[DZ, c] = x[i, 2] - partner[j, 2]
+            if is_base:
+                scratch[VX, c] = v[i, 0]
+                scratch[VY, c] = v[i, 1]
+                scratch[VZ, c] = v[i, 2]
+                scratch[WX, c] = 0.5 * w[i, 0]
+                scratch[WY, c] = 0.5 * w[i, 1]
+                scratch[WZ, c] = 0.5 * w[i, 2]
+            else:
+                scratch[VX, c] = v[i, 0] - v[j, 0]
+                scratch[VY, c] = v[i, 1] - v[j, 1]
+                scratch[VZ, c] = v[i, 2] - v[j, 2]
+                scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
+                scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
+                scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
+            # history of the last force evaluation, zero for a contact that was not touching then
+            alive = last[p] == stamp
+            scratch[HX, c] = hist[p, 0] if alive else 0.0
+            scratch[HY, c] = hist[p, 1] if alive else 0.0
+            scratch[HZ, c] = hist[p, 2] if alive else 0.0
+        contact_block_evaluate(scratch, m, kn, kt, dn, dtg, mu, diameter)
+        for c in range(m):  # write the table
+            p = selected[b0 + c]
+            i = ii[p]
+            dx = scratch[DX, c]
+            dy = scratch[DY, c]
+            dz = scratch[DZ, c]
+            ci[k] = i
+            cj[k] = jj[p]
+            cb[k] = is_base
+            force[k, 0] = scratch[FX, c]
+            force[k, 1] = scratch[FY, c]
+            force[k, 2] = scratch[FZ, c]
+            branch[k, 0] = scale * dx
+            branch[k, 1] = scale * dy
+            branch[k, 2] = scale * dz
+            point[k, 0] = x[i, 0] - 0.5 * dx
+            point[k, 1] = x[i, 1] - 0.5 * dy
+            point[k, 2] = x[i, 2] - 0.5 * dz
+            if with_extras:
+                torque[k, 0] = scratch[TX, c]
+                torque[k, 1] = scratch[TY, c]
+                torque[k, 2] = scratch[TZ, c]
+                alive = last[p] == stamp
+                energy[k] = contact_energy(dx, dy, dz, hist if alive else zero, p if alive else 0, kn, kt,
+                                           diameter)
+            k += 1
+    return k
+
+
+@njit(cache=True)
 def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
                         fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, sel, scratch, ci, cj, cb,
                         force, branch, point, with_extras, torque, energy, chosen_ff, chosen_fb, starts, counts):
@@ -599,9 +679,6 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
     the state that pass evaluated). The chunks' segments in order are what the selection
     here would give, so the table is the same. n_chunks = 0: select here."""
     d2 = diameter * diameter
-    zero = np.zeros((1, 3))
-    own_start = np.zeros((1, 2), dtype=np.int64)  # this call's selection: one segment, at 0
-    own_count = np.zeros((1, 2), dtype=np.int64)
     k = 0
     for kind in range(2):
         is_base = kind == 1
@@ -613,72 +690,46 @@ def _contact_table_into(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, f
         partner = base if is_base else x
         dn = dn_fb if is_base else dn_ff
         dtg = dt_fb if is_base else dt_ff
-        scale = 0.5 if is_base else 1.0
         if counts.shape[0] == 0:
-            own_count[0, kind] = _select(0, jj.shape[0], x, partner, ii, jj, shift, sel, d2)
-            seg_start, seg_count, selected = own_start, own_count, sel
-        else:
-            seg_start, seg_count, selected = starts, counts, chosen_fb if is_base else chosen_ff
-        for segment in range(seg_count.shape[0]):
-            s0 = seg_start[segment, kind]
-            s1 = s0 + seg_count[segment, kind]
-            for b0 in range(s0, s1, BLOCK):
-                m = min(BLOCK, s1 - b0)
-                # the gather of _contacts_pass, written out again: through one shared helper this
-                # table took twice as long (measured; the step's pass did not change)
-                for c in range(m):  # gather
-                    p = selected[b0 + c]
-                    i = ii[p]
-                    j = jj[p]
-                    scratch[DX, c] = x[i, 0] - partner[j, 0] + shift[p, 0]
-                    scratch[DY, c] = x[i, 1] - partner[j, 1] + shift[p, 1]
-                    scratch[DZ, c] = x[i, 2] - partner[j, 2]
-                    if is_base:
-                        scratch[VX, c] = v[i, 0]
-                        scratch[VY, c] = v[i, 1]
-                        scratch[VZ, c] = v[i, 2]
-                        scratch[WX, c] = 0.5 * w[i, 0]
-                        scratch[WY, c] = 0.5 * w[i, 1]
-                        scratch[WZ, c] = 0.5 * w[i, 2]
-                    else:
-                        scratch[VX, c] = v[i, 0] - v[j, 0]
-                        scratch[VY, c] = v[i, 1] - v[j, 1]
-                        scratch[VZ, c] = v[i, 2] - v[j, 2]
-                        scratch[WX, c] = 0.5 * (w[i, 0] + w[j, 0])
-                        scratch[WY, c] = 0.5 * (w[i, 1] + w[j, 1])
-                        scratch[WZ, c] = 0.5 * (w[i, 2] + w[j, 2])
-                    # history of the last force evaluation, zero for a contact that was not touching then
-                    alive = last[p] == stamp
-                    scratch[HX, c] = hist[p, 0] if alive else 0.0
-                    scratch[HY, c] = hist[p, 1] if alive else 0.0
-                    scratch[HZ, c] = hist[p, 2] if alive else 0.0
-                contact_block_evaluate(scratch, m, kn, kt, dn, dtg, mu, diameter)
-                for c in range(m):  # write the table
-                    p = selected[b0 + c]
-                    i = ii[p]
-                    dx = scratch[DX, c]
-                    dy = scratch[DY, c]
-                    dz = scratch[DZ, c]
-                    ci[k] = i
-                    cj[k] = jj[p]
-                    cb[k] = is_base
-                    force[k, 0] = scratch[FX, c]
-                    force[k, 1] = scratch[FY, c]
-                    force[k, 2] = scratch[FZ, c]
-                    branch[k, 0] = scale * dx
-                    branch[k, 1] = scale * dy
-                    branch[k, 2] = scale * dz
-                    point[k, 0] = x[i, 0] - 0.5 * dx
-                    point[k, 1] = x[i, 1] - 0.5 * dy
-                    point[k, 2] = x[i, 2] - 0.5 * dz
-                    if with_extras:
-                        torque[k, 0] = scratch[TX, c]
-                        torque[k, 1] = scratch[TY, c]
-                        torque[k, 2] = scratch[TZ, c]
-                        alive = last[p] == stamp
-                        energy[k] = contact_energy(dx, dy, dz, hist if alive else zero, p if alive else 0, kn, kt,
-                                                   diameter)
-                    k += 1
+            nc = _select(0, jj.shape[0], x, partner, ii, jj, shift, sel, d2)
+            k = _table_segment(x, v, w, partner, ii, jj, shift, hist, last, sel, 0, nc, k, is_base, stamp, kn, kt,
+                               dn, dtg, mu, diameter, scratch, ci, cj, cb, force, branch, point, with_extras, torque,
+                               energy)
+            continue
+        selected = chosen_fb if is_base else chosen_ff
+        for c in range(counts.shape[0]):
+            k = _table_segment(x, v, w, partner, ii, jj, shift, hist, last, selected, starts[c, kind],
+                               starts[c, kind] + counts[c, kind], k, is_base, stamp, kn, kt, dn, dtg, mu, diameter,
+                               scratch, ci, cj, cb, force, branch, point, with_extras, torque, energy)
+    return k
+
+
+@njit(cache=True, parallel=True)
+def _contact_table_chunks(x, v, w, base, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_i, fb_j, fb_shift, fb_hist,
+                          fb_last, stamp, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, scratch, ci, cj, cb, force,
+                          branch, point, torque, energy, chosen_ff, chosen_fb, starts, counts):
+    """``_contact_table_into`` from the last force pass's selection (no extras: ``torque``
+    and ``energy`` empty), one chunk per
+    thread (``scratch``: (n_chunks, 18, BLOCK)): chunk c writes its rows where the serial
+    table has them (after the other chunks' rows, flow-flow before flow-base), so the table
+    is the same. Returns M."""
+    n_chunks = counts.shape[0]
+    first = np.zeros((n_chunks, 2), dtype=np.int64)  # first row of chunk c's contacts of each kind
+    total_ff = 0
+    for c in range(n_chunks):
+        first[c, 0] = total_ff
+        total_ff += counts[c, 0]
+    k = total_ff
+    for c in range(n_chunks):
+        first[c, 1] = k
+        k += counts[c, 1]
+    for c in prange(n_chunks):
+        _table_segment(x, v, w, x, ff_i, ff_j, ff_shift, ff_hist, ff_last, chosen_ff, starts[c, 0],
+                       starts[c, 0] + counts[c, 0], first[c, 0], False, stamp, kn, kt, dn_ff, dt_ff, mu, diameter,
+                       scratch[c], ci, cj, cb, force, branch, point, False, torque, energy)
+        _table_segment(x, v, w, base, fb_i, fb_j, fb_shift, fb_hist, fb_last, chosen_fb, starts[c, 1],
+                       starts[c, 1] + counts[c, 1], first[c, 1], True, stamp, kn, kt, dn_fb, dt_fb, mu, diameter,
+                       scratch[c], ci, cj, cb, force, branch, point, False, torque, energy)
     return k
 
 
@@ -822,10 +873,7 @@ class DEMSystem:
             raise ValueError(f"overlap_limit must be in (0, 1) diameters, got {overlap_limit!r}")
         self.overlap_limit = float(overlap_limit)
         if n_threads is None:
-            # Below ~1500 particles a second thread hardly pays: developed N = 600 chute
-            # (10 x 5), 23.6 M particle-steps/s on 2 threads against 21.8 M on one (median of
-            # 5 rounds, docs/performance.md); a second run uses the other core better.
-            n_threads = 1 if n < AUTO_PARALLEL_MIN_PARTICLES else numba.get_num_threads()
+            n_threads = default_thread_count(n)
         if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or not (
             1 <= n_threads <= numba.config.NUMBA_NUM_THREADS
         ):
@@ -1128,11 +1176,24 @@ class DEMSystem:
             # read-only aliases made once: a slice of one is read-only too (≈ 0.5 µs per view saved)
             self._snapshot_readonly = tuple(self._readonly(b) for b in buffers)
         chosen = (pairs[0], pairs[0], _NO_SEGMENTS, _NO_SEGMENTS)  # select in the kernel
-        last = getattr(self, "_last_selection", None)
+        last = self._last_selection
         if last is not None and last[0] == self.step_count and last[1] is self._lists:
             chosen = (last[2], last[3], last[5], last[4])  # the last step's: same contacts, less work
-        m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
-                                *self._snapshot_scratch, *buffers, False, _NO_TORQUES, _NO_ENERGIES, *chosen)
+        if chosen[3].shape[0] > 1:  # and a chunk per thread, as the step had
+            n_chunks = chosen[3].shape[0]
+            scratch = getattr(self, "_snapshot_chunk_scratch", None)
+            if scratch is None or scratch.shape[0] != n_chunks:
+                scratch = self._snapshot_chunk_scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
+            previous = numba.get_num_threads()
+            numba.set_num_threads(min(n_chunks, numba.config.NUMBA_NUM_THREADS))
+            try:
+                m = _contact_table_chunks(self._x, self._v, self._w, self._base, *pairs, self.step_count,
+                                          *self._law()[:-1], scratch, *buffers, _NO_TORQUES, _NO_ENERGIES, *chosen)
+            finally:
+                numba.set_num_threads(previous)
+        else:
+            m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
+                                    *self._snapshot_scratch, *buffers, False, _NO_TORQUES, _NO_ENERGIES, *chosen)
         ci, cj, cb, force, branch, point = (b[:m] for b in self._snapshot_readonly)
         contacts = Contacts(i=ci, j=cj, is_base=cb, force=force, branch=branch, contact_point=point)
         state = getattr(self, "_state_readonly", None)

@@ -1,6 +1,7 @@
 """Coarse-grained fields on hand-made particle and contact data (Sec. III, V A)."""
 
 import h5py
+import numba
 import numpy as np
 import pytest
 
@@ -398,3 +399,34 @@ def test_contacts_below_the_grid_still_count():
         np.testing.assert_allclose(b["contact_stress"], a["contact_stress"][overlap],
                                    atol=1e-12)
         np.testing.assert_allclose(b["density"], a["density"][overlap], atol=1e-12)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_two_thread_state_roundtrip_is_bit_identical():
+    """With several threads each thread's partial sums go into the state: a run split by
+    get_state/set_state gives the unbroken run's profiles bit for bit (from another thread
+    count, the same sums continue in other groupings: equal to rounding)."""
+    rng = np.random.default_rng(12)
+    box = (3.0, 2.0)
+    snaps = [random_snapshot(rng, box=box, time=0.1 * t) for t in range(4)]
+    kwargs = dict(box=box, z_min=-2, z_max=5, dz=0.05, widths=(0.05, 1.0), n_threads=2)
+    full = CoarseGraining(**kwargs)
+    for s in snaps:
+        full.accumulate(s)
+    first = CoarseGraining(**kwargs)
+    for s in snaps[:2]:
+        first.accumulate(s)
+    state = first.get_state()
+    resumed, other = CoarseGraining(**kwargs), CoarseGraining(**{**kwargs, "n_threads": 1})
+    resumed.set_state(state)
+    other.set_state(state)
+    for s in snaps[2:]:
+        resumed.accumulate(s)
+        other.accumulate(s)
+    for w in (0.05, 1.0):
+        a, b, c = full.fields(w), resumed.fields(w), other.fields(w)
+        for key in ("density", "velocity", "contact_stress", "kinetic_stress", "fabric", "traction"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+            np.testing.assert_allclose(a[key], c[key], rtol=1e-12, atol=1e-12, err_msg=key)
+    # the one-thread layout of a state is unchanged (no per-thread arrays)
+    assert not any(k.endswith("_per_thread") for k in CoarseGraining(**{**kwargs, "n_threads": 1}).get_state())

@@ -301,8 +301,21 @@ class CoarseGraining:
                                             for z, v in self._reference]
         return json.dumps(config, sort_keys=True)
 
+    def _slot_buffers(self):
+        return (("w_moments", self._w), ("s_moments", self._s), ("d2_moments", self._d2),
+                ("g_flow_moments", self._g_flow), ("g_base_moments", self._g_base),
+                ("steps", self._steps))
+
     def get_state(self) -> dict[str, np.ndarray]:
-        """Accumulated sums as a dict of arrays (for checkpoints; see ``set_state``)."""
+        """Accumulated sums as a dict of arrays (for checkpoints; see ``set_state``).
+
+        With several threads also each thread's own sums (``<name>_per_thread``): restored
+        into an accumulator with as many threads, the continued run adds every later term
+        to the same partial sums as the unbroken run, so its results are bit-identical.
+        """
+        per_thread = {}
+        if self._slots > 1:
+            per_thread = {f"{key}_per_thread": buffer.copy() for key, buffer in self._slot_buffers()}
         return {
             # bytes as uint8: every checkpoint writer (HDF5, npz) stores numeric arrays
             "config": np.frombuffer(self._config().encode(), dtype=np.uint8).copy(),
@@ -317,6 +330,7 @@ class CoarseGraining:
             "time_last": np.array(self._time_last),
             "n_particles": np.array(self._n_particles, dtype=np.int64),
             **({"star_moments": self._star.copy()} if self._reference is not None else {}),
+            **per_thread,
         }
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None:
@@ -349,12 +363,14 @@ class CoarseGraining:
                 raise ValueError(f"coarse-graining state {key!r} has shape {value.shape}, "
                                  f"expected {reference.shape[1:]}")
             arrays[key] = value
+        exact = all(np.shape(state.get(f"{key}_per_thread", ())) == reference.shape
+                    for key, reference in self._slot_buffers())
         self.reset()
-        for key, target in (("w_moments", self._w), ("s_moments", self._s),
-                            ("d2_moments", self._d2), ("g_flow_moments", self._g_flow),
-                            ("g_base_moments", self._g_base),
-                            ("steps", self._steps)):
-            target[0] = arrays[key]
+        for key, target in self._slot_buffers():
+            if exact and self._slots > 1:  # the same threads' partial sums: bit-identical continuation
+                target[...] = np.asarray(state[f"{key}_per_thread"], dtype=float)
+            else:  # (from another number of threads: the same sums, continued in other groupings)
+                target[0] = arrays[key]
         self._n_snapshots = int(state["n_snapshots"])
         self._time_first = float(state["time_first"])
         self._time_last = float(state["time_last"])

@@ -43,7 +43,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..simd import add_scaled, add_values, prefetch, subtract_scaled, subtract_values, take_and_clear
+from ..simd import (add_scaled, add_values, prefetch, subtract_scaled, subtract_values, take_and_add,
+                    take_and_clear)
 
 __all__ = [
     "N_POWERS",
@@ -237,9 +238,8 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
     """Particles [start, stop): mass, momentum and momentum-flux moments (kernel W1) and the
     summed end-point charges of all threads (kernel G); the charges are reset to zero."""
     nb, n_w, n_wq = w_moments.shape
-    n_slots = charges.shape[0]
+    n_slots, n_particles = charges.shape[0], charges.shape[1]
     n_g, n_gq = g_flow.shape[1], g_flow.shape[2]
-    total = np.empty(N_FLOW_CHARGES)
     powers = np.empty(max(n_w, n_g))
     for i in range(start, stop):
         j, delta = _locate(z[i], z_lo, inv_b, nb)
@@ -256,22 +256,11 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
             row = (j * n_w) * n_wq + Q_MASS
             for m in range(n_w):
                 add_scaled(w_moments, row + m * n_wq, powers[m], quantities)
-        # the end-point charges summed over the threads' slots and reset (one slot: a single
-        # SIMD read; 0.0 + c keeps the bits those of the general loop's sum)
-        if n_slots == 1:
-            charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
-        else:
-            occupied = False
-            for q in range(N_FLOW_CHARGES):
-                acc = 0.0
-                for t in range(n_slots):
-                    acc += charges[t, i, q]
-                    charges[t, i, q] = 0.0
-                total[q] = acc
-                occupied |= acc != 0.0
-            charge = (total[0], total[1], total[2], total[3], total[4], total[5], total[6],
-                      total[7], total[8], total[9], total[10], total[11], total[12],
-                      total[13], total[14])
+        # the end-point charges summed over the threads' slots (0.0 + slot 0 + slot 1 + ...)
+        # and reset, each slot one SIMD read
+        charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
+        for t in range(1, n_slots):
+            charge, occupied = take_and_add(charges, (t * n_particles + i) * N_FLOW_CHARGES, charge)
         if not occupied or j >= nb:
             continue  # nothing to deposit, or G(z_grid − z) = 0 everywhere
         if j < 0:  # G = 1 at every grid point

@@ -233,12 +233,22 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
 
 
 @njit(cache=True)
+def _take_charges(charges, i):
+    """(Σ_t charges[t, i] as 0.0 + slot 0 + slot 1 + ..., any non-zero), zeroing them."""
+    n_slots, n_particles = charges.shape[0], charges.shape[1]
+    charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
+    for t in range(1, n_slots):
+        charge, occupied = take_and_add(charges, (t * n_particles + i) * N_FLOW_CHARGES, charge)
+    return charge, occupied
+
+
+@njit(cache=True)
 def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow, steps,
                      start, stop):
     """Particles [start, stop): mass, momentum and momentum-flux moments (kernel W1) and the
     summed end-point charges of all threads (kernel G); the charges are reset to zero."""
     nb, n_w, n_wq = w_moments.shape
-    n_slots, n_particles = charges.shape[0], charges.shape[1]
+    n_slots = charges.shape[0]
     n_g, n_gq = g_flow.shape[1], g_flow.shape[2]
     powers = np.empty(max(n_w, n_g))
     for i in range(start, stop):
@@ -258,9 +268,10 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
                 add_scaled(w_moments, row + m * n_wq, powers[m], quantities)
         # the end-point charges summed over the threads' slots (0.0 + slot 0 + slot 1 + ...)
         # and reset, each slot one SIMD read
-        charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
-        for t in range(1, n_slots):
-            charge, occupied = take_and_add(charges, (t * n_particles + i) * N_FLOW_CHARGES, charge)
+        if n_slots == 1:
+            charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
+        else:  # (a call: inlined, the slot loop slowed the one-slot case by ~5 %)
+            charge, occupied = _take_charges(charges, i)
         if not occupied or j >= nb:
             continue  # nothing to deposit, or G(z_grid − z) = 0 everywhere
         if j < 0:  # G = 1 at every grid point

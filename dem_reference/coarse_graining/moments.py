@@ -232,7 +232,7 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
             add_scaled(steps, C_FABRIC, inverse, fabric)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _take_charges(charges, i):
     """(Σ_t charges[t, i] as 0.0 + slot 0 + slot 1 + ..., any non-zero), zeroing them."""
     n_slots, n_particles = charges.shape[0], charges.shape[1]
@@ -270,7 +270,7 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
         # and reset, each slot one SIMD read
         if n_slots == 1:
             charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
-        else:  # (a call: inlined, the slot loop slowed the one-slot case by ~5 %)
+        else:  # (in a function inlined by numba: written here, the slot loop slowed the one-slot case ~5 %)
             charge, occupied = _take_charges(charges, i)
         if not occupied or j >= nb:
             continue  # nothing to deposit, or G(z_grid − z) = 0 everywhere

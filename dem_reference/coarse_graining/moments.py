@@ -171,7 +171,7 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
         ahead = k + PREFETCH_CONTACTS
         if ahead < stop:
             # charge rows of random particles, evicted by the DEM steps between snapshots:
-            # asked for early (N = 6000: scatter 42 -> 36 ns per particle between steps)
+            # asked for early
             prefetch(charges, contact_i[ahead] * n_charges, n_charges)
             if not is_base[ahead]:
                 prefetch(charges, contact_j[ahead] * n_charges, n_charges)
@@ -216,8 +216,8 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
         subtract_scaled(charges, i * n_charges + C_FABRIC, inverse, fabric)
         # kernel G at both ends: moments inside the binned range; below it G = 1 at every
         # grid point (bin 0 lies below all grid supports: ``steps``); above it G = 0.
-        # Written out: a helper with these branches cost ~30 ns per call in reference
-        # counting (numba could not prune it), a quarter of a base contact
+        # Written out: through a helper with these branches (array arguments) numba kept
+        # reference counting per call, which doubled the cost of a base contact
         jp, dp = _locate(zi, z_lo, inv_b, nb)
         if 0 <= jp < nb:
             _add_moments(g_base, jp, dp, stress, -inverse, 0)
@@ -270,7 +270,7 @@ def gather_particles(z, velocity, mass, z_lo, inv_b, charges, w_moments, g_flow,
         # and reset, each slot one SIMD read
         if n_slots == 1:
             charge, occupied = take_and_clear(charges, i * N_FLOW_CHARGES, N_FLOW_CHARGES)
-        else:  # (in a function inlined by numba: written here, the slot loop slowed the one-slot case ~5 %)
+        else:  # (inlined by numba; written here, the slot loop slowed the one-slot case a little)
             charge, occupied = _take_charges(charges, i)
         if not occupied or j >= nb:
             continue  # nothing to deposit, or G(z_grid − z) = 0 everywhere

@@ -83,6 +83,8 @@ def main(argv=None) -> int:
     parser.add_argument("--steps-per-snapshot", type=int, default=25)
     parser.add_argument("--dem-threads", type=int, default=1, help="DEMSystem threads (default 1)")
     parser.add_argument("--cg-threads", type=int, default=1, help="CoarseGraining threads (default 1)")
+    parser.add_argument("--tails", action="store_true",
+                        help="also print the slowest intervals (host hiccups weigh in the sums)")
     args = parser.parse_args(argv)
     print(f"uptime: {os.popen('uptime').read().strip()}")
     print(f"DEM {args.dem_threads} thread(s), CG {args.cg_threads} thread(s), {args.snapshots} intervals of {args.steps_per_snapshot} steps, "
@@ -101,6 +103,15 @@ def main(argv=None) -> int:
               f"{dem / n * 1e9:8.0f} {snap / n * 1e9:5.0f} {view / n * 1e9:5.0f} {acc / n * 1e9:5.0f} | "
               f"{acc / dem:6.1%} {(view + acc) / dem:10.1%} {(snap + acc) / dem:10.1%} "
               f"{total:14.1%} | {r['profiles'] * 1e3:.1f}", flush=True)
+        if args.tails:
+            cg = r["view"] + r["accumulate"]
+            keep = np.sort(cg)[: max(1, int(0.99 * cg.size))]
+            for name, values in (("DEM", r["dem"]), ("view + CG", cg)):
+                print(f"      {name}: median {np.median(values) * 1e3:.3f} ms, 99th percentile "
+                      f"{np.percentile(values, 99) * 1e3:.3f} ms, slowest five "
+                      f"{', '.join(f'{v * 1e3:.2f}' for v in np.sort(values)[-5:])} ms")
+            print(f"      Σ(view + CG)/ΣDEM without the slowest 1 % of the CG intervals: "
+                  f"{keep.sum() / r['dem'].sum():.1%}")
     print(f"uptime: {os.popen('uptime').read().strip()}")
     return 0
 

@@ -111,3 +111,26 @@ def test_existing_snapshot_file_is_not_overwritten(tmp_path, capsys):
     assert code == 2
     assert "already exists: pass --resume" in capsys.readouterr().err
     assert existing.read_bytes() == b"precious"
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--n-flow", "2000"], None),            # the DEM's default: all threads at N >= 1500
+    (["--n-flow", "600"], 1),                # one below
+    (["--n-flow", "2000", "--threads", "1"], 1),
+])
+def test_coarse_graining_takes_the_dem_thread_count(argv, expected):
+    import argparse
+
+    import numba
+
+    from dem_reference import cli
+    from dem_reference.system import default_thread_count
+
+    parser = argparse.ArgumentParser()
+    cli.add_dem_arguments(parser)
+    args = parser.parse_args(argv)
+    params = cli.params_from_args(args)
+    coarse_graining = cli.build_accumulators(args, params)[0]
+    if expected is None:
+        expected = numba.get_num_threads()
+    assert coarse_graining.n_threads == expected == (params.n_threads or default_thread_count(params.n_flow))

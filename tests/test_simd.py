@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from dem_reference.simd import (add_scaled, add_values, prefetch, subtract_scaled, subtract_values,
+from dem_reference.simd import (add_scaled, add_values, prefetch, subtract_scaled, subtract_values, take_and_add,
                                 take_and_clear)
 
 LENGTHS = [1, 2, 3, 5, 7, 8, 9, 10, 13, 15, 16, 17, 24]
@@ -103,3 +103,28 @@ def test_prefetch_is_only_a_hint():
     assert _prefetch_then_sum(array, 35, 40) == before.sum()
     assert _prefetch_then_sum(array, 95, 64) == before.sum()  # past the end: a hint never faults
     assert np.array_equal(array, before)
+
+
+@njit
+def _sum_slots(array, n_slots, n, i):
+    total, nonzero = take_and_clear(array, i * 15, 15)
+    for t in range(1, n_slots):
+        total, nonzero = take_and_add(array, (t * n + i) * 15, total)
+    return total, nonzero
+
+
+def test_take_and_add_is_the_running_sum_of_the_slots():
+    rng = np.random.default_rng(8)
+    slots = rng.normal(size=(3, 4, 15)) * 10.0 ** rng.integers(-8, 8, size=(3, 4, 15))
+    expected = 0.0 + slots[0, 2]
+    for t in (1, 2):
+        expected = expected + slots[t, 2]  # ((0 + s0) + s1) + s2, as the scalar loop
+    array = slots.copy()
+    total, nonzero = _sum_slots(array, 3, 4, 2)
+    assert nonzero and np.array_equal(np.array(total).view(np.int64), expected.view(np.int64))
+    assert np.all(array[:, 2] == 0.0)
+    assert np.array_equal(np.delete(array, 2, axis=1), np.delete(slots, 2, axis=1))
+    # terms that cancel exactly: nothing non-zero is left
+    array = np.zeros((2, 1, 15))
+    array[0, 0, 3], array[1, 0, 3] = 2.5, -2.5
+    assert _sum_slots(array, 2, 1, 0)[1] is False

@@ -213,14 +213,23 @@ def _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, 
     n_chunks = fbuf.shape[0]
     ok = True
     dmax = 0.0
+    mgx, mgy, mgz = mass * gx, mass * gy, mass * gz
     for i in range(lo, hi):
-        fx = mass * gx
-        fy = mass * gy
-        fz = mass * gz
-        tx = 0.0
-        ty = 0.0
-        tz = 0.0
-        for t in range(n_chunks):
+        # F = m g + buffer_0 + buffer_1 + ..., T = 0 + buffer_0 + ...: the first buffer written
+        # out (with one chunk there is then no inner loop)
+        fx = mgx + fbuf[0, i, 0]
+        fy = mgy + fbuf[0, i, 1]
+        fz = mgz + fbuf[0, i, 2]
+        tx = 0.0 + tbuf[0, i, 0]
+        ty = 0.0 + tbuf[0, i, 1]
+        tz = 0.0 + tbuf[0, i, 2]
+        fbuf[0, i, 0] = 0.0
+        fbuf[0, i, 1] = 0.0
+        fbuf[0, i, 2] = 0.0
+        tbuf[0, i, 0] = 0.0
+        tbuf[0, i, 1] = 0.0
+        tbuf[0, i, 2] = 0.0
+        for t in range(1, n_chunks):
             fx += fbuf[t, i, 0]
             fy += fbuf[t, i, 1]
             fz += fbuf[t, i, 2]
@@ -269,7 +278,7 @@ def _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, 
         w[i, 0] = wx
         w[i, 1] = wy
         w[i, 2] = wz
-        ok = ok and (abs(vx) + abs(vy) + abs(vz) + abs(wx) + abs(wy) + abs(wz) < VELOCITY_LIMIT)
+        ok &= abs(vx) + abs(vy) + abs(vz) + abs(wx) + abs(wy) + abs(wz) < VELOCITY_LIMIT  # (no branch)
     return dmax, ok
 
 

@@ -18,7 +18,8 @@ wait without bound: the threads have been shown to run concurrently.
 
 Layout of the ``sync`` array (int64, zero before a region; indices one cache line apart so
 the two counters do not share a line): ``sync[ARRIVALS]`` counts the threads at the current
-barrier, ``sync[GENERATION]`` counts completed barriers, ``sync[HANDSHAKE]`` the handshake.
+barrier, ``sync[GENERATION]`` counts completed barriers, ``sync[HANDSHAKE]`` the handshake,
+``sync[ARRIVED_TOTAL]`` the arrivals at split barriers (:func:`arrive`, :func:`wait_for_arrivals`).
 """
 
 from __future__ import annotations
@@ -30,11 +31,11 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["ARRIVALS", "GENERATION", "HANDSHAKE", "SYNC_SIZE", "atomic_add", "atomic_load",
-           "atomic_compare_exchange", "spin_pause", "yield_core", "barrier", "handshake"]
+__all__ = ["ARRIVALS", "GENERATION", "HANDSHAKE", "ARRIVED_TOTAL", "SYNC_SIZE", "atomic_add", "atomic_load",
+           "atomic_compare_exchange", "spin_pause", "yield_core", "barrier", "handshake", "arrive", "wait_for_arrivals"]
 
-ARRIVALS, GENERATION, HANDSHAKE = 0, 8, 16
-SYNC_SIZE = 24
+ARRIVALS, GENERATION, HANDSHAKE, ARRIVED_TOTAL = 0, 8, 16, 24
+SYNC_SIZE = 32
 # A cancelled handshake drives the arrival count this far below zero: any later arrival
 # still sees a negative count.
 _CANCELLED = -(1 << 40)
@@ -156,6 +157,22 @@ def handshake(sync, n_threads, max_spins):
         spins = _wait(spins)
         if spins > max_spins and atomic_compare_exchange(sync, HANDSHAKE, arrived, _CANCELLED):
             return False  # (if the exchange failed, someone arrived meanwhile: look again)
+
+
+@njit(cache=True)
+def arrive(sync):
+    """The first half of a split barrier: count this thread in (``sync[ARRIVED_TOTAL]``,
+    sequentially consistent: everything it wrote before is published) and go on."""
+    atomic_add(sync, ARRIVED_TOTAL, 1)
+
+
+@njit(cache=True)
+def wait_for_arrivals(sync, total):
+    """The second half: wait until ``total`` arrivals have been counted since the region
+    started (``total`` = n_threads × the number of split barriers so far)."""
+    spins = 0
+    while atomic_load(sync, ARRIVED_TOTAL) < total:
+        spins = _wait(spins)
 
 
 @njit(cache=True)

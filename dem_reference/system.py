@@ -55,7 +55,7 @@ from .partition import (
     build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace,
 )
 from .snapshot import Contacts, Snapshot, SnapshotView
-from .sync import SYNC_SIZE, barrier, handshake
+from .sync import SYNC_SIZE, arrive, barrier, handshake, wait_for_arrivals
 from .space import validate_box, wrap
 
 __all__ = ["DEMSystem", "SimulationBlowUpError"]
@@ -398,6 +398,7 @@ def _driver(
     steps_done = 0
     n_rebuilds = 0
     worst = 0.0
+    overlapped = False
     if n_steps > 0:
         for c in prange(n_chunks):
             dmax[c], ok[c] = half_kick_and_drift(row_split[c], row_split[c + 1], x, v, w, f, tq, ref, hm, hi_, dt)
@@ -421,8 +422,9 @@ def _driver(
                 fb_shift, fb_hist, fb_last, sel, selb, scratch[c], fbuf[c], tbuf[c], stamp, kn, kt, dn_ff, dt_ff,
                 dn_fb, dt_fb, mu, diameter, dt, counts,
             )
-        # Stop after this step if an overlap is too large (the forces are then stored).
-        more = step + 1 < n_steps and _smallest(min_rsq) >= min_rsq_allowed
+        # An overlap beyond the limit stops the run after the *next* step (forces then stored):
+        # the integration need not wait for every thread's overlap check (``_chunk_steps``).
+        more = step + 1 < n_steps and not overlapped
         # each thread integrates its own particles, even for small N: integrating them on one
         # thread moved every position and force buffer between the cores each step (N = 600,
         # 2 threads: 38 µs per step that way, 27 µs this way)
@@ -431,11 +433,14 @@ def _driver(
                 row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
             )
         steps_done = step + 1
-        if _smallest(min_rsq) < min_rsq_allowed:
-            status = 1
-            worst = diameter - math.sqrt(_smallest(min_rsq))
+        if overlapped:
             break
-    if status == 0 and not _every(ok):
+        if _smallest(min_rsq) < min_rsq_allowed:
+            overlapped = True
+            worst = diameter - math.sqrt(_smallest(min_rsq))
+    if overlapped:
+        status = 1
+    elif status == 0 and not _every(ok):
         status = 2
     return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
             fb_j, fb_shift, fb_hist, fb_last, sel, selb, counts)
@@ -464,33 +469,60 @@ _run_serial = _compile_driver("_run_serial", False)
 _run_parallel = _compile_driver("_run_parallel", True)
 
 
-# What _chunk_steps reports: the run stopped (last step, overlap or blow-up), the lists must
-# be rebuilt before the next step, or the threads did not all start (nothing was done).
-_STOPPED, _REBUILD, _NOT_CONCURRENT = 0, 1, 2
+# What _chunk_steps reports: the run stopped (last step or blow-up), the lists must be
+# rebuilt before the next step, the threads did not all start (nothing was done), or the run
+# stopped for an overlap beyond the limit (``overlap``).
+_STOPPED, _REBUILD, _NOT_CONCURRENT, _OVERLAP = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _interior_starts(row_split, ff_off, ff_j):
+    """(n_chunks,) for each chunk c the first of its particles that no lower chunk's list
+    reaches: with the half list (partners j > i) only lower chunks add forces to a chunk's
+    particles, so particles from there on have all their forces once chunk c's own force
+    pass is done."""
+    n_chunks = row_split.shape[0] - 1
+    interior = np.empty(n_chunks, dtype=np.int64)
+    reach = 0  # 1 + the highest partner of the chunks below
+    for c in range(n_chunks):
+        lo = row_split[c]
+        hi = row_split[c + 1]
+        interior[c] = min(max(lo, reach), hi)
+        for p in range(ff_off[lo], ff_off[hi]):
+            reach = max(reach, ff_j[p] + 1)
+    return interior
 
 
 @njit(cache=True)
 def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
                  fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last, fbuf, tbuf, sel, selb, scratch, gx, gy, gz, mass,
                  hm, hi_, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt, half_skin_sq, min_rsq_allowed,
-                 row_split, dmax, ok, min_rsq, counts, sync, max_spins):
+                 row_split, dmax, ok, min_rsq, counts, sync, max_spins, interior, overlap):
     """Chunk c's share of up to ``n_max`` steps from ``step0``, every chunk on its own thread
     in one parallel region, the threads meeting at spin barriers where ``_driver`` ends a
-    parallel region: after the force pass and after the integration.
+    parallel region.
 
     The arithmetic and its order are exactly ``_driver``'s (the same kernels on the same
-    chunks), so results are bit-identical to it. Every thread takes the same decisions from
-    the shared per-chunk ``dmax``, ``ok`` and ``min_rsq``, read between two barriers. With
+    chunks), so results are bit-identical to it. After its force pass a thread integrates
+    at once its particles from ``interior[c]`` on (no other thread adds forces to them),
+    and only then waits for the other force passes (a split barrier) before integrating the
+    rest; a full barrier ends the step. Every thread takes the same decisions from the
+    shared per-chunk ``dmax``, ``ok`` and ``min_rsq`` ((2, n_chunks): even and odd steps,
+    so that a thread still reading one step's values is not overwritten by the next), read
+    after that barrier. An overlap beyond the limit (``overlap`` = [seen, smallest r²],
+    shared across regions) stops the run after the next step, as in ``_driver``. With
     ``first``, the run's first half kick and drift come first. Returns (steps done, one of
-    _STOPPED, _REBUILD, _NOT_CONCURRENT); the last if the threads did not all arrive within
-    ``max_spins`` (then nothing was changed).
+    _STOPPED, _REBUILD, _NOT_CONCURRENT, _OVERLAP); _NOT_CONCURRENT if the threads did not
+    all arrive within ``max_spins`` (then nothing was changed).
     """
     n_chunks = fbuf.shape[0]
     if not handshake(sync, n_chunks, max_spins):
         return 0, _NOT_CONCURRENT
     lo = row_split[c]
     hi = row_split[c + 1]
+    mid = interior[c]
     generation = 0
+    overlapped = overlap[0] != 0.0
     if first:  # (after a rebuild, dmax still holds the displacements that called for it)
         dmax[c], ok[c] = half_kick_and_drift(lo, hi, x, v, w, f, tq, ref, hm, hi_, dt)
         generation = barrier(sync, n_chunks, generation)
@@ -499,17 +531,33 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
         if _largest(dmax) > half_skin_sq:
             return 0, _REBUILD
     for k in range(n_max):
-        min_rsq[c] = _chunk_forces(
+        slot = k % 2
+        more = k + 1 < n_max and not overlapped
+        min_rsq[slot, c] = _chunk_forces(
             c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j,
             fb_shift, fb_hist, fb_last, sel, selb, scratch, fbuf[c], tbuf[c], step0 + k + 1, kn, kt, dn_ff, dt_ff,
             dn_fb, dt_fb, mu, diameter, dt, counts,
         )
+        arrive(sync)
+        inner_dmax, inner_ok = _finish(mid, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more)
+        outer_dmax, outer_ok = 0.0, True
+        if mid > lo:  # particles the lower chunks' pairs reach: their forces must be complete
+            wait_for_arrivals(sync, (k + 1) * n_chunks)
+            outer_dmax, outer_ok = _finish(lo, mid, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt,
+                                           more)
+        dmax[c] = max(inner_dmax, outer_dmax)
+        ok[c] = inner_ok and outer_ok
         generation = barrier(sync, n_chunks, generation)
-        more = k + 1 < n_max and _smallest(min_rsq) >= min_rsq_allowed
-        dmax[c], ok[c] = _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more)
-        generation = barrier(sync, n_chunks, generation)
+        if overlapped:
+            return k + 1, _OVERLAP
+        smallest = _smallest(min_rsq[slot])
+        if smallest < min_rsq_allowed:
+            overlapped = True
+            if c == 0:
+                overlap[1] = smallest
+                overlap[0] = 1.0
         if not more or not _every(ok):
-            return k + 1, _STOPPED
+            return k + 1, _OVERLAP if overlapped else _STOPPED
         if _largest(dmax) > half_skin_sq:
             return k + 1, _REBUILD
     return n_max, _STOPPED
@@ -529,7 +577,10 @@ def _run_persistent(
     n_chunks = fbuf.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    sel, selb, scratch, dmax, ok, min_rsq, counts = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
+    sel, selb, scratch, dmax, ok, _, counts = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
+    min_rsq = np.full((2, n_chunks), np.inf)
+    overlap = np.zeros(2)
+    interior = _interior_starts(row_split, ff_off, ff_j)
     status = 0
     steps_done = 0
     n_rebuilds = 0
@@ -545,7 +596,8 @@ def _run_persistent(
                 c, first, n_steps - steps_done, step0 + steps_done, x, v, w, f, tq, base, ref, ff_off, ff_i, ff_j,
                 ff_shift, ff_hist, ff_last, fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last, fbuf, tbuf, sel, selb,
                 scratch[c], gx, gy, gz, mass, hm, hi_, kn, kt, dn_ff, dt_ff, dn_fb, dt_fb, mu, diameter, dt,
-                half_skin_sq, min_rsq_allowed, row_split, dmax, ok, min_rsq, counts, sync, patience,
+                half_skin_sq, min_rsq_allowed, row_split, dmax, ok, min_rsq, counts, sync, patience, interior,
+                overlap,
             )
         if code[0] == _NOT_CONCURRENT:
             status = 3  # only possible at the first region: concurrency, once shown, stays
@@ -553,9 +605,9 @@ def _run_persistent(
         first = False
         patience = 1 << 62  # the threads have met: later regions wait for them without bound
         steps_done += done[0]
-        if _smallest(min_rsq) < min_rsq_allowed:
+        if code[0] == _OVERLAP:
             status = 1
-            worst = diameter - math.sqrt(_smallest(min_rsq))
+            worst = diameter - math.sqrt(overlap[1])
             break
         if not _every(ok):
             status = 2
@@ -569,6 +621,7 @@ def _run_persistent(
         )
         sel = np.empty(ff_j.shape[0], dtype=np.int64)
         selb = np.empty(fb_j.shape[0], dtype=np.int64)
+        interior = _interior_starts(row_split, ff_off, ff_j)
         n_rebuilds += 1
     return (status, steps_done, n_rebuilds, worst, ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_i,
             fb_j, fb_shift, fb_hist, fb_last, sel, selb, counts)
@@ -1012,8 +1065,10 @@ class DEMSystem:
         Raises
         ------
         SimulationBlowUpError
-            If an overlap exceeds ``overlap_limit`` d or a velocity becomes non-finite; the
-            system is left at the step where this was detected.
+            If an overlap exceeds ``overlap_limit`` d (the system is left one step after the
+            step whose forces showed it, with its forces stored: with several threads the
+            integration does not wait for every thread's overlap check) or a velocity becomes
+            non-finite (left at the step where this was detected).
         """
         if not isinstance(n_steps, (int, np.integer)) or isinstance(n_steps, bool) or n_steps < 0:
             raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")

@@ -44,6 +44,25 @@ def _exchange(data, seen, rounds, sync_array):
         seen[c] = wrong
 
 
+@njit(parallel=True)
+def _split_exchange(data, seen, rounds, sync_array):
+    """Each thread publishes its round number, counts itself in at the split barrier, and
+    after waiting for both arrivals reads the other's; a full barrier ends the round."""
+    for c in prange(2):
+        if not sync.handshake(sync_array, 2, 1 << 40):
+            seen[c] = -1
+            continue
+        generation = 0
+        wrong = 0
+        for r in range(1, rounds + 1):
+            data[8 * c] = r
+            sync.arrive(sync_array)
+            sync.wait_for_arrivals(sync_array, 2 * r)
+            wrong += data[8 * (1 - c)] != r
+            generation = sync.barrier(sync_array, 2, generation)
+        seen[c] = wrong
+
+
 @njit
 def _serial_handshakes(sync_array, max_spins):
     """Two 'threads' that run one after the other (what a single numba thread does)."""
@@ -63,6 +82,43 @@ def test_barrier_makes_each_threads_writes_visible_to_the_other():
         numba.set_num_threads(previous)
     assert seen.tolist() == [0, 0]  # met, and never read a stale value
     assert sync_array[sync.GENERATION] == 40000 and sync_array[sync.ARRIVALS] == 0
+
+
+@two_threads
+def test_split_barrier_makes_each_threads_writes_visible_after_the_wait():
+    data = np.zeros(16, dtype=np.int64)
+    seen = np.zeros(2, dtype=np.int64)
+    sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
+    previous = numba.get_num_threads()
+    numba.set_num_threads(2)
+    try:
+        _split_exchange(data, seen, 20000, sync_array)
+    finally:
+        numba.set_num_threads(previous)
+    assert seen.tolist() == [0, 0]
+    assert sync_array[sync.ARRIVED_TOTAL] == 40000 and sync_array[sync.GENERATION] == 20000
+
+
+@pytest.mark.parametrize("n_chunks", [2, 3])
+def test_interior_particles_receive_no_forces_from_lower_chunks(n_chunks):
+    """Particles from ``_interior_starts`` on are partners of no lower chunk's list entry, and
+    the bound is tight: the particle just below it is one (when the chunk has a boundary)."""
+    x, xb, box, v = _lattice()
+    order = np.argsort(x[:, 2], kind="stable")  # height order, as with threads
+    system = DEMSystem(x[order], xb, box, (0.0, 0.0, -1.0), velocities=v[order], n_threads=1)
+    lists = system._lists
+    split = np.linspace(0, x.shape[0], n_chunks + 1).astype(np.int64)
+    interior = engine._interior_starts(split, lists["ff_off"], lists["ff_j"])
+    row_chunk = np.searchsorted(split[1:], lists["ff_i"], side="right")
+    partner_chunk = np.searchsorted(split[1:], lists["ff_j"], side="right")
+    for c in range(n_chunks):
+        reached = lists["ff_j"][(row_chunk < c) & (partner_chunk == c)]
+        assert split[c] <= interior[c] <= split[c + 1]
+        assert np.all(reached < interior[c])
+        if reached.size:
+            assert reached.max() == interior[c] - 1
+    assert interior[0] == 0 and np.all(lists["ff_j"] > lists["ff_i"])  # the half list: j > i
+    assert interior[1] > split[1]  # slabs of a lattice touch: the upper one has a boundary
 
 
 def test_handshake_of_threads_that_cannot_meet_is_cancelled_for_all():

@@ -28,8 +28,9 @@ def _lattice(seed=7):
 
 
 @njit(parallel=True)
-def _exchange(data, seen, rounds, sync_array):
-    """Each thread publishes its round number, meets the other, reads the other's."""
+def _exchange(data, seen, rounds, sync_array, split):
+    """Each thread publishes its round number, meets the other (a barrier, or with ``split``
+    the two halves of a split barrier), reads the other's; a barrier ends the round."""
     for c in prange(2):
         if not sync.handshake(sync_array, 2, 1 << 40):
             seen[c] = -1
@@ -38,26 +39,11 @@ def _exchange(data, seen, rounds, sync_array):
         wrong = 0
         for r in range(1, rounds + 1):
             data[8 * c] = r
-            generation = sync.barrier(sync_array, 2, generation)
-            wrong += data[8 * (1 - c)] != r
-            generation = sync.barrier(sync_array, 2, generation)
-        seen[c] = wrong
-
-
-@njit(parallel=True)
-def _split_exchange(data, seen, rounds, sync_array):
-    """Each thread publishes its round number, counts itself in at the split barrier, and
-    after waiting for both arrivals reads the other's; a full barrier ends the round."""
-    for c in prange(2):
-        if not sync.handshake(sync_array, 2, 1 << 40):
-            seen[c] = -1
-            continue
-        generation = 0
-        wrong = 0
-        for r in range(1, rounds + 1):
-            data[8 * c] = r
-            sync.arrive(sync_array)
-            sync.wait_for_arrivals(sync_array, 2 * r)
+            if split:
+                sync.arrive(sync_array)
+                sync.wait_for_arrivals(sync_array, 2 * r)
+            else:
+                generation = sync.barrier(sync_array, 2, generation)
             wrong += data[8 * (1 - c)] != r
             generation = sync.barrier(sync_array, 2, generation)
         seen[c] = wrong
@@ -70,33 +56,23 @@ def _serial_handshakes(sync_array, max_spins):
 
 
 @two_threads
-def test_barrier_makes_each_threads_writes_visible_to_the_other():
+@pytest.mark.parametrize("split", [False, True])
+def test_barriers_make_each_threads_writes_visible_to_the_other(split):
     data = np.zeros(16, dtype=np.int64)
     seen = np.zeros(2, dtype=np.int64)
     sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
     previous = numba.get_num_threads()
     numba.set_num_threads(2)
     try:
-        _exchange(data, seen, 20000, sync_array)
+        _exchange(data, seen, 20000, sync_array, split)
     finally:
         numba.set_num_threads(previous)
     assert seen.tolist() == [0, 0]  # met, and never read a stale value
-    assert sync_array[sync.GENERATION] == 40000 and sync_array[sync.ARRIVALS] == 0
-
-
-@two_threads
-def test_split_barrier_makes_each_threads_writes_visible_after_the_wait():
-    data = np.zeros(16, dtype=np.int64)
-    seen = np.zeros(2, dtype=np.int64)
-    sync_array = np.zeros(sync.SYNC_SIZE, dtype=np.int64)
-    previous = numba.get_num_threads()
-    numba.set_num_threads(2)
-    try:
-        _split_exchange(data, seen, 20000, sync_array)
-    finally:
-        numba.set_num_threads(previous)
-    assert seen.tolist() == [0, 0]
-    assert sync_array[sync.ARRIVED_TOTAL] == 40000 and sync_array[sync.GENERATION] == 20000
+    assert sync_array[sync.ARRIVALS] == 0
+    if split:
+        assert sync_array[sync.ARRIVED_TOTAL] == 40000 and sync_array[sync.GENERATION] == 20000
+    else:
+        assert sync_array[sync.GENERATION] == 40000 and sync_array[sync.ARRIVED_TOTAL] == 0
 
 
 @pytest.mark.parametrize("n_chunks", [2, 3])

@@ -1249,12 +1249,15 @@ class DEMSystem:
             if scratch is None or scratch.shape[0] != n_chunks:
                 scratch = self._snapshot_chunk_scratch = np.empty((n_chunks, N_SCRATCH_ROWS, BLOCK))
             previous = numba.get_num_threads()
-            numba.set_num_threads(min(n_chunks, numba.config.NUMBA_NUM_THREADS))
+            wanted = min(n_chunks, numba.config.NUMBA_NUM_THREADS)
+            if previous != wanted:  # (usually it is: each change costs ≈ 1 µs)
+                numba.set_num_threads(wanted)
             try:
                 m = _contact_table_chunks(self._x, self._v, self._w, self._base, *pairs, self.step_count,
                                           *self._law()[:-1], scratch, *buffers, _NO_TORQUES, _NO_ENERGIES, *chosen)
             finally:
-                numba.set_num_threads(previous)
+                if previous != wanted:
+                    numba.set_num_threads(previous)
         else:
             m = _contact_table_into(self._x, self._v, self._w, self._base, *pairs, self.step_count, *self._law(),
                                     *self._snapshot_scratch, *buffers, False, _NO_TORQUES, _NO_ENERGIES, *chosen)

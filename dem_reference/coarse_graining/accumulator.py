@@ -471,8 +471,16 @@ class CoarseGraining:
         if self.n_threads == 1:
             mo.accumulate_snapshot_serial(*args)
         else:
-            with _threads(self.n_threads):
+            # (written out, not ``_threads``: the context manager cost ≈ 3 µs per snapshot, and
+            # numba's thread count usually is already this one)
+            previous = numba.get_num_threads()
+            if previous != self.n_threads:
+                numba.set_num_threads(self.n_threads)
+            try:
                 mo.accumulate_snapshot(*args)
+            finally:
+                if previous != self.n_threads:
+                    numba.set_num_threads(previous)
         if self._reference is not None:
             for k, (z_ref, v_ref) in enumerate(self._reference):
                 fluctuation = velocity - np.column_stack(

@@ -160,17 +160,17 @@ def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb
                     for q in range(start[cell], start[cell + 1]):
                         k = items[q]
                         if k < n:
-                            if k <= i:
-                                continue
+                            # branch-free: k > i and the distance are coin flips for the branch
+                            # predictor; the entry is written at nff and kept by counting it
                             ddx = x[i, 0] - x[k, 0] + sx
                             ddy = x[i, 1] - x[k, 1] + sy
                             ddz = x[i, 2] - x[k, 2]
-                            if ddx * ddx + ddy * ddy + ddz * ddz < rc2:
-                                if fill_mode and nff < ff_j.shape[0]:
-                                    ff_j[nff] = k
-                                    ff_shift[nff, 0] = sx
-                                    ff_shift[nff, 1] = sy
-                                nff += 1
+                            keep = (k > i) & (ddx * ddx + ddy * ddy + ddz * ddz < rc2)
+                            if fill_mode and nff < ff_j.shape[0]:
+                                ff_j[nff] = k
+                                ff_shift[nff, 0] = sx
+                                ff_shift[nff, 1] = sy
+                            nff += keep
                         else:
                             b = k - n
                             ddx = x[i, 0] - base[b, 0] + sx

@@ -1159,8 +1159,7 @@ class DEMSystem:
         # (these lists, this step) and reused by ``_snapshot_view``
         self._last_selection = None
         if status == 0 and steps_done > 0:
-            self._last_selection = (self.step_count, self._lists, out[16], out[17], out[18],
-                                    self._selection_starts(self._row_split))
+            self._last_selection = (self.step_count, self._lists, out[16], out[17], out[18])
         self.n_rebuilds += int(n_rebuilds)
         if status != 0:
             t_c = p.collision_time()
@@ -1176,12 +1175,6 @@ class DEMSystem:
                 f"simulation blew up at step {self.step_count} (t = {self.time:.6g}): {what}; likely cause: "
                 f"{advice} (or overlapping initial particles / too soft contacts for the load)"
             )
-
-    def _selection_starts(self, row_split: np.ndarray) -> np.ndarray:
-        """(n_chunks, 2) first list entry of each chunk, flow-flow and flow-base: where a force
-        pass leaves the chunk's selection (``_chunk_forces``)."""
-        L = self._lists
-        return np.ascontiguousarray(np.stack([L["ff_off"][row_split[:-1]], L["fb_off"][row_split[:-1]]], axis=1))
 
     def max_overlap(self) -> float:
         """Largest overlap d − r over all touching pairs (0 if none)."""
@@ -1242,7 +1235,12 @@ class DEMSystem:
         chosen = (pairs[0], pairs[0], _NO_SEGMENTS, _NO_SEGMENTS)  # select in the kernel
         last = self._last_selection
         if last is not None and last[0] == self.step_count and last[1] is self._lists:
-            chosen = (last[2], last[3], last[5], last[4])  # the last step's: same contacts, less work
+            # the last step's: same contacts, less work. A chunk's selection starts at its first
+            # list entry (``_chunk_forces``; the chunks are still those of that step: they
+            # change only with the lists)
+            first_rows = self._row_split[:-1]
+            starts = np.column_stack((self._lists["ff_off"][first_rows], self._lists["fb_off"][first_rows]))
+            chosen = (last[2], last[3], starts, last[4])
         if chosen[3].shape[0] > 1:  # and a chunk per thread, as the step had
             n_chunks = chosen[3].shape[0]
             scratch = getattr(self, "_snapshot_chunk_scratch", None)

@@ -190,7 +190,8 @@ def breakdown(state: dict, repeats: int = 9, calls: int = 500) -> dict[str, floa
     @njit
     def finish(k, x, v, w, f, tq, ref, fbuf, tbuf):
         for _ in range(k):
-            engine._finish(0, x.shape[0], x, v, w, f, tq, ref, fbuf, tbuf, 0.0, 0.0, -1.0, 1.0, 1e-5, 1e-4, 0.0, True)
+            engine._finish(0, x.shape[0], x, v, w, f, tq, ref, fbuf, tbuf, 0, fbuf.shape[0] - 1, 0.0, 0.0, -1.0, 1.0,
+                           1e-5, 1e-4, 0.0, True)
 
     d2 = system.params.diameter ** 2
     t_select, count = _best_cpu_time(select_only, x, base, ffi, ffj, ffs, fbi, fbj, fbs, sel, selb, d2,

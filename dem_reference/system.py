@@ -202,34 +202,42 @@ def _chunk_forces(c, row_split, x, v, w, base, ff_off, ff_i, ff_j, ff_shift, ff_
 
 
 @njit(cache=True)
-def _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more):
-    """Per particle in [lo, hi): F = m g + Σ_t buffer_t (buffers zeroed), T likewise; second half kick;
-    if ``more``, the first half kick and the drift of the next step.
+def _finish(lo, hi, x, v, w, f, tq, ref, fbuf, tbuf, first_buffer, last_buffer, gx, gy, gz, mass, hm, hi_, dt,
+            more):
+    """Per particle in [lo, hi): F = m g + Σ_t buffer_t for t = first_buffer..last_buffer
+    (those buffers zeroed), T likewise; second half kick; if ``more``, the first half kick and
+    the drift of the next step.
+
+    The buffers left out must hold zeros for these particles: then the sum is bit-for-bit
+    the sum over all buffers (a buffer entry is +0.0 or a nonzero sum, never −0.0, so adding
+    it is exact). With the half list, chunk c's buffer holds forces only on its own particles
+    and the higher ones its pairs reach; so chunk c's particles need buffers 0..c, those no
+    lower chunk reaches (``_interior_starts``) only buffer c.
 
     Returns (max squared displacement since the list build, all velocities finite). The
     arithmetic per particle is exactly that of half_kick + half_kick_and_drift, so a run
     split into two calls is bit-identical to one call.
     """
-    n_chunks = fbuf.shape[0]
     ok = True
     dmax = 0.0
     mgx, mgy, mgz = mass * gx, mass * gy, mass * gz
+    b0 = first_buffer
     for i in range(lo, hi):
-        # F = m g + buffer_0 + buffer_1 + ..., T = 0 + buffer_0 + ...: the first buffer written
-        # out (with one chunk there is then no inner loop)
-        fx = mgx + fbuf[0, i, 0]
-        fy = mgy + fbuf[0, i, 1]
-        fz = mgz + fbuf[0, i, 2]
-        tx = 0.0 + tbuf[0, i, 0]
-        ty = 0.0 + tbuf[0, i, 1]
-        tz = 0.0 + tbuf[0, i, 2]
-        fbuf[0, i, 0] = 0.0
-        fbuf[0, i, 1] = 0.0
-        fbuf[0, i, 2] = 0.0
-        tbuf[0, i, 0] = 0.0
-        tbuf[0, i, 1] = 0.0
-        tbuf[0, i, 2] = 0.0
-        for t in range(1, n_chunks):
+        # F = m g + buffer_b0 + ..., T = 0 + buffer_b0 + ...: the first buffer written out (with
+        # one buffer there is then no inner loop)
+        fx = mgx + fbuf[b0, i, 0]
+        fy = mgy + fbuf[b0, i, 1]
+        fz = mgz + fbuf[b0, i, 2]
+        tx = 0.0 + tbuf[b0, i, 0]
+        ty = 0.0 + tbuf[b0, i, 1]
+        tz = 0.0 + tbuf[b0, i, 2]
+        fbuf[b0, i, 0] = 0.0
+        fbuf[b0, i, 1] = 0.0
+        fbuf[b0, i, 2] = 0.0
+        tbuf[b0, i, 0] = 0.0
+        tbuf[b0, i, 1] = 0.0
+        tbuf[b0, i, 2] = 0.0
+        for t in range(b0 + 1, last_buffer + 1):
             fx += fbuf[t, i, 0]
             fy += fbuf[t, i, 1]
             fz += fbuf[t, i, 2]
@@ -430,7 +438,8 @@ def _driver(
         # 2 threads: 38 µs per step that way, 27 µs this way)
         for c in prange(n_chunks):
             dmax[c], ok[c] = _finish(
-                row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more
+                row_split[c], row_split[c + 1], x, v, w, f, tq, ref, fbuf, tbuf, 0, c, gx, gy, gz, mass, hm, hi_, dt,
+                more,
             )
         steps_done = step + 1
         if overlapped:
@@ -539,12 +548,14 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
             dn_fb, dt_fb, mu, diameter, dt, counts,
         )
         arrive(sync)
-        inner_dmax, inner_ok = _finish(mid, hi, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt, more)
+        # (only this chunk's buffer holds forces on these particles)
+        inner_dmax, inner_ok = _finish(mid, hi, x, v, w, f, tq, ref, fbuf, tbuf, c, c, gx, gy, gz, mass, hm, hi_, dt,
+                                       more)
         outer_dmax, outer_ok = 0.0, True
         if mid > lo:  # particles the lower chunks' pairs reach: their forces must be complete
             wait_for_arrivals(sync, (k + 1) * n_chunks)
-            outer_dmax, outer_ok = _finish(lo, mid, x, v, w, f, tq, ref, fbuf, tbuf, gx, gy, gz, mass, hm, hi_, dt,
-                                           more)
+            outer_dmax, outer_ok = _finish(lo, mid, x, v, w, f, tq, ref, fbuf, tbuf, 0, c, gx, gy, gz, mass, hm, hi_,
+                                           dt, more)
         dmax[c] = max(inner_dmax, outer_dmax)
         ok[c] = inner_ok and outer_ok
         generation = barrier(sync, n_chunks, generation)

@@ -164,3 +164,28 @@ def test_threads_that_do_not_meet_fall_back_with_nothing_lost(monkeypatch):
         numba.set_num_threads(previous)
     assert not system._persistent
     _states_equal(system, reference)
+
+
+@two_threads
+@pytest.mark.parametrize("persistent", [True, False])
+def test_each_step_consumes_every_force_a_thread_adds_to_the_other_chunk(persistent):
+    """The integration sums, per particle, only the force buffers that can hold forces on it
+    (a chunk's own, and lower chunks' for the particles their pairs reach): after every run
+    all buffers are zero again (nothing carried into a later step), and the trajectory is
+    that of one thread up to rounding."""
+    x, xb, box, v = _lattice()
+    kw = dict(velocities=5.0 * v, renumber_interval=97)
+    threads = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), n_threads=2, **kw)
+    threads._persistent = persistent
+    single = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), n_threads=1, **kw)
+    for steps in (1, 60, 140):
+        threads.run(steps)
+        single.run(steps)
+        assert threads._persistent == persistent
+        assert not threads._fbuf.any() and not threads._tbuf.any()
+        lists = threads._lists
+        interior = engine._interior_starts(threads._row_split, lists["ff_off"], lists["ff_j"])
+        assert interior[1] > threads._row_split[1]  # the upper chunk has particles the lower one reaches
+    assert threads.n_rebuilds >= 2
+    for name in ("positions", "velocities", "angular_velocities"):
+        np.testing.assert_allclose(getattr(threads, name), getattr(single, name), rtol=0, atol=1e-8, err_msg=name)

@@ -14,7 +14,10 @@ Boxes with fewer than three cells per periodic direction are handled by visiting
 distinct (cell, image) combination once, so the same particle may appear with two
 different shifts (two distinct periodic contacts) when ``l < 2·cutoff``. The only
 requirement is ``l > cutoff`` in x and y (no particle can reach its own image).
-The build is serial and its output order depends only on the input: deterministic.
+The build is serial and its output order depends only on the input: deterministic. Its rows
+are independent: :func:`scan_rows` scans a chunk of them, :func:`assemble_chunks` joins the
+chunks into the serial build's lists (the persistent driver of ``DEMSystem`` scans the
+chunks on its threads).
 """
 
 from __future__ import annotations
@@ -26,7 +29,12 @@ from numba import njit
 
 __all__ = [
     "NeighbourList",
+    "assemble_chunks",
     "build_neighbour_list",
+    "cell_grid",
+    "chunk_capacities",
+    "chunk_row_split",
+    "scan_rows",
     "check_box_for_cutoff",
     "row_index",
     "transfer_history",
@@ -64,7 +72,9 @@ def wrap_positions_inplace(x, lx, ly):
 
 
 @njit(cache=True)
-def _cell_grid(x, base, lx, ly, cutoff):
+def cell_grid(x, base, lx, ly, cutoff):
+    """Linked cells of the flowing and base particles: (ncx, ncy, ncz, cell of each particle
+    (N + Nb,), CSR start of each cell, items (particle indices, base ones as N + b))."""
     n = x.shape[0]
     nb = base.shape[0]
     ntot = n + nb
@@ -116,17 +126,20 @@ def _cell_grid(x, base, lx, ly, cutoff):
 
 
 @njit(cache=True)
-def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift):
-    """Count (fill_mode False) or fill (True) the two half lists; returns the true counts.
+def scan_rows(x, base, lx, ly, cutoff, grid, r0, r1, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift):
+    """Count (fill_mode False) or fill (True) rows r0..r1-1 of the two half lists into arrays
+    that start with row r0's first entry (``ff_off[i]`` relative to it for i in [r0, r1);
+    ``grid`` from ``cell_grid``); returns the true counts. Rows are independent, so chunks of
+    rows can be scanned by different threads (``DEMSystem``'s persistent driver).
 
     In fill mode entries beyond the capacity of ``ff_j``/``fb_j`` are counted, not stored.
     """
     n = x.shape[0]
-    ncx, ncy, ncz, cell_of, start, items = _cell_grid(x, base, lx, ly, cutoff)
+    ncx, ncy, ncz, cell_of, start, items = grid
     rc2 = cutoff * cutoff
     nff = 0
     nfb = 0
-    for i in range(n):
+    for i in range(r0, r1):
         c = cell_of[i]
         cx = c % ncx
         cy = (c // ncx) % ncy
@@ -182,6 +195,16 @@ def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb
                                     fb_shift[nfb, 0] = sx
                                     fb_shift[nfb, 1] = sy
                                 nfb += 1
+    return nff, nfb
+
+
+@njit(cache=True)
+def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift):
+    """Count (fill_mode False) or fill (True) the two half lists; returns the true counts."""
+    n = x.shape[0]
+    grid = cell_grid(x, base, lx, ly, cutoff)
+    nff, nfb = scan_rows(x, base, lx, ly, cutoff, grid, 0, n, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb_j,
+                         fb_shift)
     if fill_mode:
         ff_off[n] = nff
         fb_off[n] = nfb
@@ -257,6 +280,72 @@ def build_neighbour_list(x, base, lx, ly, cutoff):
     ff_shift = ff_shift[:nff].copy()
     fb_j = fb_j[:nfb].copy()
     fb_shift = fb_shift[:nfb].copy()
+    _sort_rows(ff_off, ff_j, ff_shift)
+    _sort_rows(fb_off, fb_j, fb_shift)
+    return ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift
+
+
+@njit(cache=True)
+def chunk_row_split(n, n_chunks):
+    """(n_chunks + 1,) bounds of ``n_chunks`` chunks of rows with equal numbers of particles
+    (scanning a row costs about the same everywhere)."""
+    if n_chunks < 1:
+        raise ValueError("n_chunks must be at least 1")
+    split = np.empty(n_chunks + 1, dtype=np.int64)
+    for c in range(n_chunks + 1):
+        split[c] = (n * c) // n_chunks
+    return split
+
+
+@njit(cache=True)
+def chunk_capacities(split, n_base):
+    """(n_chunks + 1, 2) cumulative capacities (flow-flow, flow-base) of the chunks' scratch
+    lists, as :func:`build_neighbour_list`'s first pass."""
+    n_chunks = split.shape[0] - 1
+    cap = np.zeros((n_chunks + 1, 2), dtype=np.int64)
+    for c in range(n_chunks):
+        rows = split[c + 1] - split[c]
+        cap[c + 1, 0] = cap[c, 0] + 8 * rows + 64
+        cap[c + 1, 1] = cap[c, 1] + 8 * min(rows, 4 * n_base + 16) + 64
+    return cap
+
+
+@njit(cache=True)
+def assemble_chunks(x, base, lx, ly, cutoff, split, cap, counts, ff_off, tmp_j, tmp_shift, fb_off, tmp_bj,
+                    tmp_bshift):
+    """The lists of :func:`build_neighbour_list` from chunks of rows scanned separately by
+    :func:`scan_rows` (chunk c into the scratch arrays from ``cap[c]`` on, ``counts[c]``
+    entries, offsets relative to its first entry in ``ff_off``/``fb_off``): concatenated and
+    sorted, entry for entry the serial build (a row does not depend on other rows). If a
+    chunk overflowed its capacity the serial build is run instead."""
+    n = x.shape[0]
+    n_chunks = split.shape[0] - 1
+    for c in range(n_chunks):
+        if counts[c, 0] > cap[c + 1, 0] - cap[c, 0] or counts[c, 1] > cap[c + 1, 1] - cap[c, 1]:
+            return build_neighbour_list(x, base, lx, ly, cutoff)
+    n_ff = 0
+    n_fb = 0
+    for c in range(n_chunks):
+        n_ff += counts[c, 0]
+        n_fb += counts[c, 1]
+    ff_j = np.empty(n_ff, dtype=np.int64)
+    ff_shift = np.empty((n_ff, 2), dtype=np.float64)
+    fb_j = np.empty(n_fb, dtype=np.int64)
+    fb_shift = np.empty((n_fb, 2), dtype=np.float64)
+    first_ff = 0
+    first_fb = 0
+    for c in range(n_chunks):
+        for i in range(split[c], split[c + 1]):
+            ff_off[i] += first_ff
+            fb_off[i] += first_fb
+        ff_j[first_ff:first_ff + counts[c, 0]] = tmp_j[cap[c, 0]:cap[c, 0] + counts[c, 0]]
+        ff_shift[first_ff:first_ff + counts[c, 0]] = tmp_shift[cap[c, 0]:cap[c, 0] + counts[c, 0]]
+        fb_j[first_fb:first_fb + counts[c, 1]] = tmp_bj[cap[c, 1]:cap[c, 1] + counts[c, 1]]
+        fb_shift[first_fb:first_fb + counts[c, 1]] = tmp_bshift[cap[c, 1]:cap[c, 1] + counts[c, 1]]
+        first_ff += counts[c, 0]
+        first_fb += counts[c, 1]
+    ff_off[n] = first_ff
+    fb_off[n] = first_fb
     _sort_rows(ff_off, ff_j, ff_shift)
     _sort_rows(fb_off, fb_j, fb_shift)
     return ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift

@@ -52,7 +52,8 @@ from .contact import (
 from .integrate import VELOCITY_LIMIT, half_kick_and_drift
 from .params import ContactParams
 from .partition import (
-    build_neighbour_list, check_box_for_cutoff, row_index, transfer_history, wrap_positions_inplace,
+    assemble_chunks, build_neighbour_list, cell_grid, check_box_for_cutoff, chunk_capacities, chunk_row_split,
+    row_index, scan_rows, transfer_history, wrap_positions_inplace,
 )
 from .snapshot import Contacts, Snapshot, SnapshotView
 from .sync import SYNC_SIZE, arrive, barrier, handshake, wait_for_arrivals
@@ -297,6 +298,16 @@ def _relist(x_old, x_new, base, order, renumbered, ff_off, ff_j, ff_shift, ff_hi
     the live histories carried over from the old lists (pre-wrap positions ``x_old``, old
     numbering); ``renumbered`` lets flow-flow pairs change rows. Returns the 12 list arrays."""
     n_off, n_j, n_shift, nb_off, nb_j, nb_shift = build_neighbour_list(x_new, base, lx, ly, cutoff)
+    return _carry_over(x_old, x_new, base, order, renumbered, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off,
+                       fb_j, fb_shift, fb_hist, fb_last, lx, ly, valid_stamp, n_off, n_j, n_shift, nb_off, nb_j,
+                       nb_shift)
+
+
+@njit(cache=True)
+def _carry_over(x_old, x_new, base, order, renumbered, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j,
+                fb_shift, fb_hist, fb_last, lx, ly, valid_stamp, n_off, n_j, n_shift, nb_off, nb_j, nb_shift):
+    """:func:`_relist` after the build: the live histories carried over into the new lists
+    (n_*: flow-flow, nb_*: flow-base); returns the 12 list arrays."""
     n_hist = np.empty((n_j.shape[0], 3), dtype=np.float64)
     n_last = np.empty(n_j.shape[0], dtype=np.int64)
     transfer_history(ff_off, ff_j, ff_shift, ff_hist, ff_last, x_old, n_off, n_j, n_shift, n_hist, n_last,
@@ -625,11 +636,37 @@ def _run_persistent(
             break
         if code[0] == _STOPPED:
             break
-        (ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
-         fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last) = _rebuild(
-            x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
-            lx, ly, cutoff, step0 + steps_done,
+        # _rebuild, with the rows of the list build scanned by the threads (``prange`` here,
+        # not in a separate parallel function: numba can crash calling a parallel function
+        # from a cached serial one, numba issue #8578); the same lists as the serial build
+        x_old = x.copy()
+        wrap_positions_inplace(x, lx, ly)
+        grid = cell_grid(x, base, lx, ly, cutoff)
+        scan_split = chunk_row_split(x.shape[0], n_chunks)
+        cap = chunk_capacities(scan_split, base.shape[0])
+        tmp_j = np.empty(cap[n_chunks, 0], dtype=np.int64)
+        tmp_shift = np.empty((cap[n_chunks, 0], 2), dtype=np.float64)
+        tmp_bj = np.empty(cap[n_chunks, 1], dtype=np.int64)
+        tmp_bshift = np.empty((cap[n_chunks, 1], 2), dtype=np.float64)
+        new_ff_off = np.zeros(x.shape[0] + 1, dtype=np.int64)
+        new_fb_off = np.zeros(x.shape[0] + 1, dtype=np.int64)
+        scanned = np.zeros((n_chunks, 2), dtype=np.int64)
+        for c in prange(n_chunks):
+            scanned[c, 0], scanned[c, 1] = scan_rows(
+                x, base, lx, ly, cutoff, grid, scan_split[c], scan_split[c + 1], True, new_ff_off,
+                tmp_j[cap[c, 0]:cap[c + 1, 0]], tmp_shift[cap[c, 0]:cap[c + 1, 0]], new_fb_off,
+                tmp_bj[cap[c, 1]:cap[c + 1, 1]], tmp_bshift[cap[c, 1]:cap[c + 1, 1]],
+            )
+        n_off, n_j, n_shift, nb_off, nb_j, nb_shift = assemble_chunks(
+            x, base, lx, ly, cutoff, scan_split, cap, scanned, new_ff_off, tmp_j, tmp_shift, new_fb_off, tmp_bj,
+            tmp_bshift,
         )
+        (ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
+         fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last) = _carry_over(
+            x_old, x, base, np.arange(x.shape[0]), False, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j,
+            fb_shift, fb_hist, fb_last, lx, ly, step0 + steps_done, n_off, n_j, n_shift, nb_off, nb_j, nb_shift,
+        )
+        ref[:, :] = x
         sel = np.empty(ff_j.shape[0], dtype=np.int64)
         selb = np.empty(fb_j.shape[0], dtype=np.int64)
         interior = _interior_starts(row_split, ff_off, ff_j)

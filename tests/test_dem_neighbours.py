@@ -5,7 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dem_reference.partition import NeighbourList
+from dem_reference.partition import (
+    NeighbourList, assemble_chunks, build_neighbour_list, cell_grid, chunk_capacities, chunk_row_split, scan_rows,
+)
+from dem_reference.space import wrap
 from dem_reference.params import ContactParams
 from dem_reference.system import DEMSystem
 
@@ -49,6 +52,41 @@ def test_neighbour_list_equals_naive(box, n, nb, seed):
     assert flow == ref_flow
     assert base == ref_base
     assert len(ref_flow) > 0 and len(ref_base) > 0
+
+
+@pytest.mark.parametrize("n_chunks", [1, 2, 3, 7, 200])
+@pytest.mark.parametrize("box, n, nb, seed", [((6.0, 5.0), 120, 30, 0), ((1.5, 4.0), 6, 4, 2), ((2.5, 2.5), 60, 10, 5)])
+def test_rows_scanned_in_chunks_give_the_serial_lists(box, n, nb, seed, n_chunks):
+    """Chunks of rows scanned separately (as the threads of the persistent driver do) and
+    assembled give the serial build's lists entry for entry; more chunks than particles, and
+    a packing so dense that chunks overflow their first-pass capacity (then the serial build
+    is used), included."""
+    rng = np.random.default_rng(seed)
+    x = wrap(np.column_stack([rng.uniform(0, box[0], n), rng.uniform(0, box[1], n), rng.uniform(0, 1 + n / 30, n)]),
+             box)
+    xb = np.column_stack([rng.uniform(0, box[0], nb), rng.uniform(0, box[1], nb), rng.uniform(-1.0, 0.0, nb)])
+    serial = build_neighbour_list(x, xb, *box, 1.2)
+    grid = cell_grid(x, xb, *box, 1.2)
+    split = chunk_row_split(n, n_chunks)
+    cap = chunk_capacities(split, nb)
+    tmp = [np.empty(cap[-1, 0], np.int64), np.empty((cap[-1, 0], 2)), np.empty(cap[-1, 1], np.int64),
+           np.empty((cap[-1, 1], 2))]
+    ff_off, fb_off = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
+    counts = np.zeros((n_chunks, 2), np.int64)
+    for c in range(n_chunks):
+        (a, b), (p, q) = cap[c], cap[c + 1]
+        counts[c] = scan_rows(x, xb, *box, 1.2, grid, split[c], split[c + 1], True, ff_off, tmp[0][a:p], tmp[1][a:p],
+                              fb_off, tmp[2][b:q], tmp[3][b:q])
+    chunks = assemble_chunks(x, xb, *box, 1.2, split, cap, counts, ff_off, tmp[0], tmp[1], fb_off, tmp[2], tmp[3])
+    for a, b in zip(serial, chunks):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert serial[1].size > 0 and serial[4].size > 0
+    assert split[0] == 0 and split[-1] == n and np.all(np.diff(split) >= 0)
+
+
+def test_chunk_split_rejects_no_chunks():
+    with pytest.raises(ValueError, match="n_chunks"):
+        chunk_row_split(10, 0)
 
 
 def test_two_images_of_one_pair_are_both_listed():

@@ -32,8 +32,7 @@ __all__ = [
     "assemble_chunks",
     "build_neighbour_list",
     "cell_grid",
-    "chunk_capacities",
-    "chunk_row_split",
+    "chunk_scratch",
     "scan_rows",
     "check_box_for_cutoff",
     "row_index",
@@ -286,36 +285,37 @@ def build_neighbour_list(x, base, lx, ly, cutoff):
 
 
 @njit(cache=True)
-def chunk_row_split(n, n_chunks):
-    """(n_chunks + 1,) bounds of ``n_chunks`` chunks of rows with equal numbers of particles
-    (scanning a row costs about the same everywhere)."""
+def chunk_scratch(n, n_base, n_chunks):
+    """Work arrays for scanning ``n`` rows in ``n_chunks`` chunks of equal numbers of particles
+    (scanning a row costs about the same everywhere) with :func:`scan_rows`.
+
+    Returns (split (n_chunks + 1,) row bounds, cap (n_chunks + 1, 2) cumulative capacities
+    (flow-flow, flow-base; per chunk as :func:`build_neighbour_list`'s first pass), scratch
+    flow-flow partners and shifts, scratch flow-base partners and shifts, ff_off and fb_off
+    (n + 1,) zeros, counts (n_chunks, 2) zeros).
+    """
     if n_chunks < 1:
         raise ValueError("n_chunks must be at least 1")
     split = np.empty(n_chunks + 1, dtype=np.int64)
     for c in range(n_chunks + 1):
         split[c] = (n * c) // n_chunks
-    return split
-
-
-@njit(cache=True)
-def chunk_capacities(split, n_base):
-    """(n_chunks + 1, 2) cumulative capacities (flow-flow, flow-base) of the chunks' scratch
-    lists, as :func:`build_neighbour_list`'s first pass."""
-    n_chunks = split.shape[0] - 1
     cap = np.zeros((n_chunks + 1, 2), dtype=np.int64)
     for c in range(n_chunks):
         rows = split[c + 1] - split[c]
         cap[c + 1, 0] = cap[c, 0] + 8 * rows + 64
         cap[c + 1, 1] = cap[c, 1] + 8 * min(rows, 4 * n_base + 16) + 64
-    return cap
+    return (split, cap, np.empty(cap[n_chunks, 0], dtype=np.int64), np.empty((cap[n_chunks, 0], 2)),
+            np.empty(cap[n_chunks, 1], dtype=np.int64), np.empty((cap[n_chunks, 1], 2)),
+            np.zeros(n + 1, dtype=np.int64), np.zeros(n + 1, dtype=np.int64), np.zeros((n_chunks, 2), dtype=np.int64))
 
 
 @njit(cache=True)
 def assemble_chunks(x, base, lx, ly, cutoff, split, cap, counts, ff_off, tmp_j, tmp_shift, fb_off, tmp_bj,
                     tmp_bshift):
     """The lists of :func:`build_neighbour_list` from chunks of rows scanned separately by
-    :func:`scan_rows` (chunk c into the scratch arrays from ``cap[c]`` on, ``counts[c]``
-    entries, offsets relative to its first entry in ``ff_off``/``fb_off``): concatenated and
+    :func:`scan_rows` into the arrays of :func:`chunk_scratch` (chunk c into the scratch
+    arrays from ``cap[c]`` on, ``counts[c]`` entries, offsets relative to its first entry in
+    ``ff_off``/``fb_off``): concatenated and
     sorted, entry for entry the serial build (a row does not depend on other rows). If a
     chunk overflowed its capacity the serial build is run instead."""
     n = x.shape[0]

@@ -52,8 +52,8 @@ from .contact import (
 from .integrate import VELOCITY_LIMIT, half_kick_and_drift
 from .params import ContactParams
 from .partition import (
-    assemble_chunks, build_neighbour_list, cell_grid, check_box_for_cutoff, chunk_capacities, chunk_row_split,
-    row_index, scan_rows, transfer_history, wrap_positions_inplace,
+    assemble_chunks, build_neighbour_list, cell_grid, check_box_for_cutoff, chunk_scratch, row_index, scan_rows,
+    transfer_history, wrap_positions_inplace,
 )
 from .snapshot import Contacts, Snapshot, SnapshotView
 from .sync import SYNC_SIZE, arrive, barrier, handshake, wait_for_arrivals
@@ -321,14 +321,27 @@ def _carry_over(x_old, x_new, base, order, renumbered, ff_off, ff_j, ff_shift, f
 
 
 @njit(cache=True)
+def _wrap_for_rebuild(x, lx, ly):
+    """Wrap ``x`` into the box in place; returns (its pre-wrap copy, the identity order)."""
+    x_old = x.copy()
+    wrap_positions_inplace(x, lx, ly)
+    return x_old, np.arange(x.shape[0])
+
+
+@njit(cache=True)
+def _set_reference(ref, x):
+    """``ref[:] = x``: the positions of the list build, from which displacements count."""
+    ref[:, :] = x
+
+
+@njit(cache=True)
 def _rebuild(x, base, ref, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift, fb_hist, fb_last,
              lx, ly, cutoff, valid_stamp):
     """Wrap positions, rebuild both lists, carry the live histories over; returns the new arrays."""
-    x_old = x.copy()
-    wrap_positions_inplace(x, lx, ly)
-    lists = _relist(x_old, x, base, np.arange(x.shape[0]), False, ff_off, ff_j, ff_shift, ff_hist, ff_last,
-                    fb_off, fb_j, fb_shift, fb_hist, fb_last, lx, ly, cutoff, valid_stamp)
-    ref[:, :] = x
+    x_old, order = _wrap_for_rebuild(x, lx, ly)
+    lists = _relist(x_old, x, base, order, False, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift,
+                    fb_hist, fb_last, lx, ly, cutoff, valid_stamp)
+    _set_reference(ref, x)
     return lists
 
 
@@ -639,18 +652,11 @@ def _run_persistent(
         # _rebuild, with the rows of the list build scanned by the threads (``prange`` here,
         # not in a separate parallel function: numba can crash calling a parallel function
         # from a cached serial one, numba issue #8578); the same lists as the serial build
-        x_old = x.copy()
-        wrap_positions_inplace(x, lx, ly)
+        # (array expressions here would each become a parallel region: the serial parts are calls)
+        x_old, order = _wrap_for_rebuild(x, lx, ly)
         grid = cell_grid(x, base, lx, ly, cutoff)
-        scan_split = chunk_row_split(x.shape[0], n_chunks)
-        cap = chunk_capacities(scan_split, base.shape[0])
-        tmp_j = np.empty(cap[n_chunks, 0], dtype=np.int64)
-        tmp_shift = np.empty((cap[n_chunks, 0], 2), dtype=np.float64)
-        tmp_bj = np.empty(cap[n_chunks, 1], dtype=np.int64)
-        tmp_bshift = np.empty((cap[n_chunks, 1], 2), dtype=np.float64)
-        new_ff_off = np.zeros(x.shape[0] + 1, dtype=np.int64)
-        new_fb_off = np.zeros(x.shape[0] + 1, dtype=np.int64)
-        scanned = np.zeros((n_chunks, 2), dtype=np.int64)
+        (scan_split, cap, tmp_j, tmp_shift, tmp_bj, tmp_bshift, new_ff_off, new_fb_off,
+         scanned) = chunk_scratch(x.shape[0], base.shape[0], n_chunks)
         for c in prange(n_chunks):
             scanned[c, 0], scanned[c, 1] = scan_rows(
                 x, base, lx, ly, cutoff, grid, scan_split[c], scan_split[c + 1], True, new_ff_off,
@@ -663,10 +669,10 @@ def _run_persistent(
         )
         (ff_off, ff_i, ff_j, ff_shift, ff_hist, ff_last,
          fb_off, fb_i, fb_j, fb_shift, fb_hist, fb_last) = _carry_over(
-            x_old, x, base, np.arange(x.shape[0]), False, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j,
-            fb_shift, fb_hist, fb_last, lx, ly, step0 + steps_done, n_off, n_j, n_shift, nb_off, nb_j, nb_shift,
+            x_old, x, base, order, False, ff_off, ff_j, ff_shift, ff_hist, ff_last, fb_off, fb_j, fb_shift,
+            fb_hist, fb_last, lx, ly, step0 + steps_done, n_off, n_j, n_shift, nb_off, nb_j, nb_shift,
         )
-        ref[:, :] = x
+        _set_reference(ref, x)
         sel = np.empty(ff_j.shape[0], dtype=np.int64)
         selb = np.empty(fb_j.shape[0], dtype=np.int64)
         interior = _interior_starts(row_split, ff_off, ff_j)

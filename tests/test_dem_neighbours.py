@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dem_reference.partition import (
-    NeighbourList, assemble_chunks, build_neighbour_list, cell_grid, chunk_capacities, chunk_row_split, scan_rows,
+    NeighbourList, assemble_chunks, build_neighbour_list, cell_grid, chunk_scratch, scan_rows,
 )
 from dem_reference.space import wrap
 from dem_reference.params import ContactParams
@@ -67,12 +67,7 @@ def test_rows_scanned_in_chunks_give_the_serial_lists(box, n, nb, seed, n_chunks
     xb = np.column_stack([rng.uniform(0, box[0], nb), rng.uniform(0, box[1], nb), rng.uniform(-1.0, 0.0, nb)])
     serial = build_neighbour_list(x, xb, *box, 1.2)
     grid = cell_grid(x, xb, *box, 1.2)
-    split = chunk_row_split(n, n_chunks)
-    cap = chunk_capacities(split, nb)
-    tmp = [np.empty(cap[-1, 0], np.int64), np.empty((cap[-1, 0], 2)), np.empty(cap[-1, 1], np.int64),
-           np.empty((cap[-1, 1], 2))]
-    ff_off, fb_off = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
-    counts = np.zeros((n_chunks, 2), np.int64)
+    split, cap, *tmp, ff_off, fb_off, counts = chunk_scratch(n, nb, n_chunks)
     for c in range(n_chunks):
         (a, b), (p, q) = cap[c], cap[c + 1]
         counts[c] = scan_rows(x, xb, *box, 1.2, grid, split[c], split[c + 1], True, ff_off, tmp[0][a:p], tmp[1][a:p],
@@ -86,7 +81,7 @@ def test_rows_scanned_in_chunks_give_the_serial_lists(box, n, nb, seed, n_chunks
 
 def test_chunk_split_rejects_no_chunks():
     with pytest.raises(ValueError, match="n_chunks"):
-        chunk_row_split(10, 0)
+        chunk_scratch(10, 0, 0)
 
 
 def test_two_images_of_one_pair_are_both_listed():

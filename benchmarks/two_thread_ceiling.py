@@ -20,6 +20,14 @@ speed-up S = 2T / (T + o) gives the per-region overhead o = T (2/S − 1). The s
 both threads in one region meeting at a :func:`dem_reference.sync.barrier` after each chunk
 (as the DEM does) gives the cost of a barrier the same way.
 
+With ``--host-check`` it only checks whether the shared host gives this process both cores
+now (run it just before a benchmark, ≈ 2 s): per round, a dependent chain of 5·10^7
+operations on one thread, then one such chain on each of two threads at once (one parallel
+region); printed are both times and their ratio, ≈ 1.00 on a quiet host. When the host
+takes one core away for a while the two-thread time and the ratio rise, and a two-thread
+DEM step, which waits for the slower core every step, slows down with them while a
+one-thread run is barely touched (docs/performance.md, "DEM", session 6).
+
 With ``--oversubscribed`` it instead starts two processes at once, each running the chute
 on two threads (four threads on the two cores), first with the threads in one parallel
 region per rebuild (the default), then with two parallel regions per step, and prints each
@@ -27,6 +35,7 @@ process's time per step.
 
     python benchmarks/two_thread_ceiling.py --cases 600 2000 --rounds 9
     python benchmarks/two_thread_ceiling.py --oversubscribed --cases 2000
+    python benchmarks/two_thread_ceiling.py --host-check --rounds 8
 """
 
 from __future__ import annotations
@@ -141,6 +150,26 @@ def region_overhead(rounds: int) -> None:
               f"{t * (2 / b - 1) * 1e6:.2f} µs per barrier")
 
 
+def host_check(rounds: int, length: int = 5 * 10**7) -> None:
+    """One chain on one thread, then one on each of two threads at once, per round."""
+    a = np.ones(16)
+    _chain(a, 0, 1)
+    _regions(a, 1, 1)
+    ratios = []
+    print("one thread [s]  two threads [s]  ratio")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        _chain(a, 0, length)
+        t1 = time.perf_counter()
+        _regions(a, 1, length)
+        t2 = time.perf_counter()
+        ratios.append((t2 - t1) / (t1 - t0))
+        print(f"{t1 - t0:14.3f}  {t2 - t1:15.3f}  {ratios[-1]:5.2f}")
+    ratios = np.array(ratios)
+    outside = int(np.sum((ratios < 0.9) | (ratios > 1.1)))
+    print(f"median ratio {np.median(ratios):.2f}; {outside} of {ratios.size} rounds outside 0.9-1.1")
+
+
 def oversubscribed(n: int, develop: float, steps: int) -> None:
     """Two processes at once, each on two threads; per process µs per step."""
     developed_configuration(n, develop, n_threads=1)  # cached before the processes start
@@ -168,8 +197,15 @@ def main(argv=None) -> int:
     parser.add_argument("--particle-steps", type=float, default=4e6, help="per timed run (single copy)")
     parser.add_argument("--oversubscribed", action="store_true",
                         help="two 2-thread processes at once (one vs two parallel regions per step)")
+    parser.add_argument("--host-check", action="store_true",
+                        help="only check whether both cores are free now (--rounds rounds)")
     args = parser.parse_args(argv)
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     print(f"uptime: {os.popen('uptime').read().strip()}")
+    if args.host_check:
+        host_check(args.rounds)
+        return 0
     if args.oversubscribed:
         for n in args.cases:
             oversubscribed(n, args.develop, max(100, int(args.particle_steps / n)))

@@ -21,7 +21,7 @@ both threads in one region meeting at a :func:`dem_reference.sync.barrier` after
 (as the DEM does) gives the cost of a barrier the same way.
 
 With ``--host-check`` it only checks whether the shared host gives this process both cores
-now (run it just before a benchmark, ≈ 2 s): per round, a dependent chain of 5·10^7
+now (run it just before a benchmark; a few seconds): per round, a dependent chain of 5·10^7
 operations on one thread, then one such chain on each of two threads at once (one parallel
 region); printed are both times and their ratio, ≈ 1.00 on a quiet host. When the host
 takes one core away for a while the two-thread time and the ratio rise, and a two-thread

@@ -502,10 +502,10 @@ _run_serial = _compile_driver("_run_serial", False)
 _run_parallel = _compile_driver("_run_parallel", True)
 
 
-# What _chunk_steps reports: the run stopped (last step or blow-up), the lists must be
-# rebuilt before the next step, the threads did not all start (nothing was done), or the run
-# stopped for an overlap beyond the limit (``overlap``).
-_STOPPED, _REBUILD, _NOT_CONCURRENT, _OVERLAP = 0, 1, 2, 3
+# What _chunk_steps reports: the run stopped (last step), the lists must be rebuilt before
+# the next step, the threads did not all start (nothing was done), the run stopped for an
+# overlap beyond the limit (``overlap``), or for a non-finite or huge velocity.
+_STOPPED, _REBUILD, _NOT_CONCURRENT, _OVERLAP, _NONFINITE = 0, 1, 2, 3, 4
 
 
 @njit(cache=True)
@@ -540,13 +540,17 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
     at once its particles from ``interior[c]`` on (no other thread adds forces to them),
     and only then waits for the other force passes (a split barrier) before integrating the
     rest; a full barrier ends the step. Every thread takes the same decisions from the
-    shared per-chunk ``dmax``, ``ok`` and ``min_rsq`` ((2, n_chunks): even and odd steps,
-    so that a thread still reading one step's values is not overwritten by the next), read
-    after that barrier. An overlap beyond the limit (``overlap`` = [seen, smallest r²],
-    shared across regions) stops the run after the next step, as in ``_driver``. With
+    shared per-chunk ``dmax``, ``ok`` and ``min_rsq``, read after that barrier; each is
+    (2, n_chunks), even and odd steps (the first half kick and drift: odd), because a thread
+    that has nothing to wait for at the split barrier (the lowest chunk) may finish the
+    next step and write its values while another thread, delayed after the barrier, still
+    reads this step's: with one slot per chunk the two could take different decisions and
+    the threads would wait for each other for ever (seen: a test hung). An overlap beyond
+    the limit (``overlap`` = [seen, smallest r²], shared across regions) stops the run after
+    the next step, as in ``_driver``. With
     ``first``, the run's first half kick and drift come first. Returns (steps done, one of
-    _STOPPED, _REBUILD, _NOT_CONCURRENT, _OVERLAP); _NOT_CONCURRENT if the threads did not
-    all arrive within ``max_spins`` (then nothing was changed).
+    _STOPPED, _REBUILD, _NOT_CONCURRENT, _OVERLAP, _NONFINITE); _NOT_CONCURRENT if the
+    threads did not all arrive within ``max_spins`` (then nothing was changed).
     """
     n_chunks = fbuf.shape[0]
     if not handshake(sync, n_chunks, max_spins):
@@ -556,12 +560,12 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
     mid = interior[c]
     generation = 0
     overlapped = overlap[0] != 0.0
-    if first:  # (after a rebuild, dmax still holds the displacements that called for it)
-        dmax[c], ok[c] = half_kick_and_drift(lo, hi, x, v, w, f, tq, ref, hm, hi_, dt)
+    if first:
+        dmax[1, c], ok[1, c] = half_kick_and_drift(lo, hi, x, v, w, f, tq, ref, hm, hi_, dt)
         generation = barrier(sync, n_chunks, generation)
-        if not _every(ok):
-            return 0, _STOPPED
-        if _largest(dmax) > half_skin_sq:
+        if not _every(ok[1]):
+            return 0, _NONFINITE
+        if _largest(dmax[1]) > half_skin_sq:
             return 0, _REBUILD
     for k in range(n_max):
         slot = k % 2
@@ -580,8 +584,8 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
             wait_for_arrivals(sync, (k + 1) * n_chunks)
             outer_dmax, outer_ok = _finish(lo, mid, x, v, w, f, tq, ref, fbuf, tbuf, 0, c, gx, gy, gz, mass, hm, hi_,
                                            dt, more)
-        dmax[c] = max(inner_dmax, outer_dmax)
-        ok[c] = inner_ok and outer_ok
+        dmax[slot, c] = max(inner_dmax, outer_dmax)
+        ok[slot, c] = inner_ok and outer_ok
         generation = barrier(sync, n_chunks, generation)
         if overlapped:
             return k + 1, _OVERLAP
@@ -591,9 +595,12 @@ def _chunk_steps(c, first, n_max, step0, x, v, w, f, tq, base, ref, ff_off, ff_i
             if c == 0:
                 overlap[1] = smallest
                 overlap[0] = 1.0
-        if not more or not _every(ok):
-            return k + 1, _OVERLAP if overlapped else _STOPPED
-        if _largest(dmax) > half_skin_sq:
+        finite = _every(ok[slot])
+        if not more or not finite:
+            if overlapped:
+                return k + 1, _OVERLAP
+            return k + 1, _STOPPED if finite else _NONFINITE
+        if _largest(dmax[slot]) > half_skin_sq:
             return k + 1, _REBUILD
     return n_max, _STOPPED
 
@@ -612,7 +619,10 @@ def _run_persistent(
     n_chunks = fbuf.shape[0]
     hm = 0.5 * dt / mass
     hi_ = 0.5 * dt / inertia
-    sel, selb, scratch, dmax, ok, _, counts = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
+    sel, selb, scratch, _, _, _, counts = _driver_scratch(n_chunks, ff_j.shape[0], fb_j.shape[0])
+    # even and odd steps (``_chunk_steps``)
+    dmax = np.zeros((2, n_chunks))
+    ok = np.ones((2, n_chunks), dtype=np.bool_)
     min_rsq = np.full((2, n_chunks), np.inf)
     overlap = np.zeros(2)
     interior = _interior_starts(row_split, ff_off, ff_j)
@@ -644,7 +654,7 @@ def _run_persistent(
             status = 1
             worst = diameter - math.sqrt(overlap[1])
             break
-        if not _every(ok):
+        if code[0] == _NONFINITE:
             status = 2
             break
         if code[0] == _STOPPED:

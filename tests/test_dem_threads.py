@@ -3,6 +3,10 @@ two-regions-per-step driver: same bits, same stops, a safe fall-back."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numba
 import numpy as np
 import pytest
@@ -189,3 +193,58 @@ def test_each_step_consumes_every_force_a_thread_adds_to_the_other_chunk(persist
     assert threads.n_rebuilds >= 2
     for name in ("positions", "velocities", "angular_velocities"):
         np.testing.assert_allclose(getattr(threads, name), getattr(single, name), rtol=0, atol=1e-8, err_msg=name)
+
+
+_REBUILD_EVERY_FEW_STEPS = """
+import subprocess
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from naive import dem_random_packing
+from dem_reference import system as engine
+from dem_reference.system import DEMSystem
+
+rng = np.random.default_rng(0)
+box = (4.0, 3.5)
+gx, gy = np.meshgrid(np.arange(4) * box[0] / 4, np.arange(3) * box[1] / 3)
+xb = np.column_stack([gx.ravel(), gy.ravel(), rng.uniform(-0.3, 0.0, gx.size)])
+x = dem_random_packing(40, box, (0.6, 4.0), rng, min_distance=0.985, avoid=xb)
+v = rng.normal(size=(40, 3)) * 3.0
+w = rng.normal(size=(40, 3)) * 3.0
+# a competing process: the threads are then often descheduled right after a barrier
+busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+states = []
+try:
+    for persistent in (True, False):
+        engine.USE_PERSISTENT_REGION = persistent
+        s = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), velocities=v, angular_velocities=w, n_threads=2, skin=0.002)
+        for _ in range(10):
+            s.run(2000)
+        assert s._persistent == persistent
+        states.append(s.get_state())
+        print(persistent, s.n_rebuilds, flush=True)
+finally:
+    busy.kill()
+assert all(np.array_equal(states[0][k], states[1][k]) for k in states[0])
+print("ok")
+"""
+
+
+@two_threads
+def test_threads_agree_on_every_rebuild_when_lists_expire_every_few_steps():
+    """A tiny skin makes nearly every step end with a rebuild decision, taken by each thread
+    from the per-chunk values after the full barrier. The lowest chunk's thread never waits
+    at the split barrier, so it can finish the next step (and write its values) while the
+    other thread, descheduled just after the barrier, still reads this step's: the values
+    must be kept per step (even/odd), or the threads can decide differently and wait for
+    each other for ever. A stress test, run beside a competing process and in a subprocess
+    (a deadlocked parallel region cannot be interrupted): with one slot per chunk the suite
+    hung once in this way, and scripts like this one hung in some runs, not all (it depends
+    on the scheduling); it must never hang, and the run must equal the two-regions driver's."""
+    tests = os.path.dirname(os.path.abspath(__file__))
+    out = subprocess.run([sys.executable, "-c", _REBUILD_EVERY_FEW_STEPS, tests], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.split()
+    assert lines[-1] == "ok"
+    assert int(lines[1]) > 20000 // 10  # a rebuild at least every 10 steps: the race is exercised

@@ -90,8 +90,8 @@ def contact_force(pair, d, v, w, hist, p, update):
     s[WX, 0], s[WY, 0], s[WZ, 0] = w
     s[HX, 0], s[HY, 0], s[HZ, 0] = hist[p, 0], hist[p, 1], hist[p, 2]
     if update:
-        contact_block(pair, s, 1)
+        contact_block(pair, s, s.shape[1])
         hist[p, 0], hist[p, 1], hist[p, 2] = s[HX, 0], s[HY, 0], s[HZ, 0]
     else:
-        contact_block_evaluate(pair, s, 1)
+        contact_block_evaluate(pair, s, s.shape[1])
     return s[FX, 0], s[FY, 0], s[FZ, 0], s[TX, 0], s[TY, 0], s[TZ, 0]

@@ -386,7 +386,8 @@ def finish_chunks(particles, ref, fbuf, tbuf, row_split, settings, more, dmax, o
     """Every chunk's integration (:func:`finish`, buffers 0..c for chunk c), results as
     :func:`kick_chunks`."""
     for c in range(row_split.shape[0] - 1):
-        dmax[c], ok[c] = finish(particles, ref, fbuf, tbuf, row_split[c], row_split[c + 1], 0, c, settings, more)
+        dmax[c], ok[c] = finish(particles, ref, fbuf, tbuf, row_split[c], row_split[c + 1], np.int64(0), c, settings,
+                                more)
 
 
 def run_steps(n_steps, step0, particles, base, lists, law, settings, fbuf, tbuf, row_split):
@@ -496,15 +497,15 @@ def contact_table_into(particles, base, lists, law, settings, stamp, sel, scratc
     (valid only for the state that pass evaluated); the chunks' segments in order are what
     the selection here would give, so the table is the same."""
     d2 = settings.diameter * settings.diameter
-    k = 0
+    k = np.int64(0)
     for kind in range(2):
         is_base = kind == 1
         plist = lists.fb if is_base else lists.ff
         partner = base if is_base else particles.x
         pair = law.fb if is_base else law.ff
         if starts.shape[0] == 0:
-            nc = select(particles.x, partner, plist, sel, 0, plist.j.shape[0], d2)
-            k = table_segment(particles, partner, plist, pair, sel, 0, nc, k, is_base, stamp, scratch, table)
+            nc = select(particles.x, partner, plist, sel, np.int64(0), plist.j.shape[0], d2)
+            k = table_segment(particles, partner, plist, pair, sel, np.int64(0), nc, k, is_base, stamp, scratch, table)
             continue
         chosen = selection.fb if is_base else selection.ff
         for c in range(starts.shape[0]):
@@ -514,9 +515,6 @@ def contact_table_into(particles, base, lists, law, settings, stamp, sel, scratc
     return k
 
 
-_NO_STARTS = np.empty((0, 2), dtype=np.int64)
-
-
 @njit(cache=True)
 def contact_table(particles, base, lists, law, settings, stamp):
     """All touching pairs of the current state, forces evaluated at this state without
@@ -524,13 +522,13 @@ def contact_table(particles, base, lists, law, settings, stamp):
     zero): a :class:`ContactTable` with torques and elastic energies."""
     d2 = settings.diameter * settings.diameter
     sel = np.empty(max(lists.ff.j.shape[0], lists.fb.j.shape[0]), dtype=np.int64)
-    m = (select(particles.x, particles.x, lists.ff, sel, 0, lists.ff.j.shape[0], d2)
-         + select(particles.x, base, lists.fb, sel, 0, lists.fb.j.shape[0], d2))
+    m = (select(particles.x, particles.x, lists.ff, sel, np.int64(0), lists.ff.j.shape[0], d2)
+         + select(particles.x, base, lists.fb, sel, np.int64(0), lists.fb.j.shape[0], d2))
     table = ContactTable(np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty(m, dtype=np.bool_),
                          np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)), np.empty(m))
-    no_selection = Selection(sel, sel, _NO_STARTS)
+    no_starts = np.empty((0, 2), dtype=np.int64)  # (a global would be read-only: one more specialisation)
     contact_table_into(particles, base, lists, law, settings, stamp, sel, np.empty((N_SCRATCH_ROWS, BLOCK)), table,
-                       no_selection, _NO_STARTS)
+                       Selection(sel, sel, no_starts), no_starts)
     return table
 
 

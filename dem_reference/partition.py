@@ -206,8 +206,8 @@ def _scan(x, base, lx, ly, cutoff, fill_mode, ff_off, ff_j, ff_shift, fb_off, fb
     """Count (fill_mode False) or fill (True) the two half lists; returns the true counts."""
     n = x.shape[0]
     grid = cell_grid(x, base, lx, ly, cutoff)
-    nff, nfb = scan_rows(x, base, (lx, ly, cutoff), grid, 0, n, fill_mode, (ff_off, ff_j, ff_shift, fb_off, fb_j,
-                                                                             fb_shift))
+    lists = (ff_off, ff_j, ff_shift, fb_off, fb_j, fb_shift)
+    nff, nfb = scan_rows(x, base, (lx, ly, cutoff), grid, np.int64(0), n, fill_mode, lists)
     if fill_mode:
         ff_off[n] = nff
         fb_off[n] = nfb

@@ -7,7 +7,16 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Contacts", "Snapshot", "SnapshotView", "SnapshotAccumulator"]
+__all__ = ["Contacts", "Snapshot", "SnapshotView", "SnapshotAccumulator", "read_only"]
+
+
+def read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only view of ``array`` (no copy). The arrays of a :class:`SnapshotView` are
+    such views, and kernels given snapshot data take them in that one form: numba compiles a
+    kernel once per writability of its array arguments."""
+    view = array.view()
+    view.flags.writeable = False
+    return view
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import platform
 
+import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
@@ -147,7 +148,7 @@ def handshake(sync, n_threads, max_spins):
     """
     if atomic_add(sync, HANDSHAKE, 1) < 0:
         return False  # cancelled before this thread arrived
-    spins = 0
+    spins = np.int64(0)
     while True:
         arrived = atomic_load(sync, HANDSHAKE)
         if arrived >= n_threads:
@@ -170,7 +171,7 @@ def arrive(sync):
 def wait_for_arrivals(sync, total):
     """The second half: wait until ``total`` arrivals have been counted since the region
     started (``total`` = n_threads × the number of split barriers so far)."""
-    spins = 0
+    spins = np.int64(0)
     while atomic_load(sync, ARRIVED_TOTAL) < total:
         spins = _wait(spins)
 
@@ -183,7 +184,7 @@ def barrier(sync, n_threads, generation):
         atomic_add(sync, ARRIVALS, -n_threads)  # last to arrive: reset, then release the others
         atomic_add(sync, GENERATION, 1)
     else:
-        spins = 0
+        spins = np.int64(0)
         while atomic_load(sync, GENERATION) == generation:
             spins = _wait(spins)
     return generation + 1

@@ -32,7 +32,7 @@ from .contact import N_SCRATCH_ROWS
 from .kernels import BLOCK, STATUS_OK, STATUS_OVERLAP
 from .params import ContactParams
 from .partition import build_neighbour_list, check_box_for_cutoff, row_index
-from .snapshot import Contacts, Snapshot, SnapshotView
+from .snapshot import Contacts, Snapshot, SnapshotView, read_only
 from .space import as_particle_array, validate_box, wrap
 from .state import ContactTable, Law, NeighbourLists, PairList, Particles, Selection, StepSettings
 
@@ -82,12 +82,6 @@ def _lists_from(arrays: dict, ref: np.ndarray) -> NeighbourLists:
     """NeighbourLists from arrays keyed as in ``get_state`` (``ff_off`` ...)."""
     return NeighbourLists(*(PairList(*(arrays[f"{kind}_{k}"] for k in PairList._fields)) for kind in ("ff", "fb")),
                           ref)
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    view = a.view()
-    view.flags.writeable = False
-    return view
 
 
 class DEMSystem:
@@ -240,8 +234,8 @@ class DEMSystem:
     def _public(self, a: np.ndarray) -> np.ndarray:
         """A per-particle internal array in the caller's order, read-only (a view if not renumbered)."""
         if self._order is None:
-            return _readonly(a)
-        return _readonly(a[self._rank])
+            return read_only(a)
+        return read_only(a[self._rank])
 
     # ------------------------------------------------------------------ public API
     @property
@@ -277,7 +271,7 @@ class DEMSystem:
 
     @property
     def base_positions(self) -> np.ndarray:
-        return _readonly(self._base)
+        return read_only(self._base)
 
     @property
     def driver(self) -> str:
@@ -289,20 +283,20 @@ class DEMSystem:
     def work_split(self) -> np.ndarray:
         """(n_threads + 1,) read-only chunk bounds in the internal particle numbering: chunk c
         owns particles ``work_split[c]:work_split[c + 1]``."""
-        return _readonly(self._row_split)
+        return read_only(self._row_split)
 
     @property
     def neighbour_lists(self) -> NeighbourLists:
         """Read-only views of the neighbour lists (internal numbering), with histories."""
-        return NeighbourLists(*(PairList(*map(_readonly, plist)) for plist in self._lists[:2]),
-                              _readonly(self._lists.ref))
+        return NeighbourLists(*(PairList(*map(read_only, plist)) for plist in self._lists[:2]),
+                              read_only(self._lists.ref))
 
     @property
     def force_buffers(self) -> tuple[np.ndarray, np.ndarray]:
         """Read-only per-chunk force and torque buffers (n_threads, N, 3), in which each
         chunk's force pass sums its contacts' forces; each step's integration consumes them,
         so they hold zeros between runs."""
-        return _readonly(self._fbuf), _readonly(self._tbuf)
+        return read_only(self._fbuf), read_only(self._tbuf)
 
     def kernel_arguments(self) -> tuple[Particles, np.ndarray, NeighbourLists, Law, StepSettings]:
         """The live structures (particles, base positions, lists, law, settings) that the
@@ -503,7 +497,7 @@ class DEMSystem:
             self._snapshot_buffers = buffers
             self._snapshot_scratch = (np.empty(rows, dtype=np.int64), np.empty((N_SCRATCH_ROWS, BLOCK)))
             # read-only aliases made once: a slice of one is read-only too (≈ 0.5 µs per view saved)
-            self._snapshot_readonly = tuple(_readonly(b) for b in buffers[:6])
+            self._snapshot_readonly = tuple(read_only(b) for b in buffers[:6])
         sel = self._snapshot_scratch[0]
         selection, starts = Selection(sel, sel, _NO_STARTS), _NO_STARTS  # select in the kernel
         last = self._last_selection
@@ -537,7 +531,7 @@ class DEMSystem:
         state = getattr(self, "_state_readonly", None)
         if state is None or state[0] is not self._particles:
             # (renumbering replaces the arrays)
-            state = (self._particles,) + tuple(_readonly(a) for a in self._particles[:3])
+            state = (self._particles,) + tuple(read_only(a) for a in self._particles[:3])
             self._state_readonly = state
         return SnapshotView(
             time=self.time, positions=state[1], velocities=state[2], angular_velocities=state[3], contacts=contacts,

@@ -86,7 +86,8 @@ def _kick_region(particles, ref, settings, work):
 @njit(cache=True, parallel=True)
 def _force_region(particles, base, ff, fb, ref, law_ff, law_fb, settings, work, stamp):
     min_rsq = work.min_rsq
-    for c in prange(work.row_split.shape[0] - 1):
+    for chunk in prange(work.row_split.shape[0] - 1):
+        c = np.int64(chunk)  # (prange's index is unsigned: one more specialisation of the callee)
         min_rsq[c] = chunk_forces(c, work.row_split, particles, base, NeighbourLists(ff, fb, ref),
                                        Law(law_ff, law_fb), settings, Selection(work.sel_ff, work.sel_fb, work.counts),
                                        work.scratch[c], work.fbuf[c], work.tbuf[c], stamp)
@@ -98,8 +99,10 @@ def _finish_region(particles, ref, settings, work, more):
     # thread moved every position and force buffer between the cores each step (N = 600,
     # 2 threads: 38 µs per step that way, 27 µs this way)
     split, dmax, ok = work.row_split, work.dmax, work.ok
-    for c in prange(split.shape[0] - 1):
-        dmax[c], ok[c] = finish(particles, ref, work.fbuf, work.tbuf, split[c], split[c + 1], 0, c, settings, more)
+    for chunk in prange(split.shape[0] - 1):
+        c = np.int64(chunk)
+        dmax[c], ok[c] = finish(particles, ref, work.fbuf, work.tbuf, split[c], split[c + 1], np.int64(0), c, settings,
+                                more)
 
 
 _NO_ROWS = np.empty(0, dtype=np.int64)
@@ -213,7 +216,7 @@ def chunk_steps(c, first, n_max, step0, particles, base, lists, law, settings, w
     lo = work.row_split[c]
     hi = work.row_split[c + 1]
     mid = meeting.interior[c]
-    generation = 0
+    generation = np.int64(0)
     overlapped = overlap[0] != 0.0
     if first:
         dmax[1, c], ok[1, c] = half_kick_and_drift(lo, hi, x, v, w, f, tq, lists.ref, settings.hm, settings.hw,
@@ -234,7 +237,8 @@ def chunk_steps(c, first, n_max, step0, particles, base, lists, law, settings, w
         outer_dmax, outer_ok = 0.0, True
         if mid > lo:  # particles the lower chunks' pairs reach: their forces must be complete
             wait_for_arrivals(sync, (k + 1) * n_chunks)
-            outer_dmax, outer_ok = finish(particles, lists.ref, work.fbuf, work.tbuf, lo, mid, 0, c, settings, more)
+            outer_dmax, outer_ok = finish(particles, lists.ref, work.fbuf, work.tbuf, lo, mid, np.int64(0), c, settings,
+                                          more)
         dmax[slot, c] = max(inner_dmax, outer_dmax)
         ok[slot, c] = inner_ok and outer_ok
         generation = barrier(sync, n_chunks, generation)
@@ -260,7 +264,8 @@ def chunk_steps(c, first, n_max, step0, particles, base, lists, law, settings, w
 def _steps_region(steps, particles, base, ff, fb, ref, law_ff, law_fb, settings, work, meeting, max_spins):
     first, n_max, step0 = steps
     done, code = meeting.done, meeting.code
-    for c in prange(work.row_split.shape[0] - 1):
+    for chunk in prange(work.row_split.shape[0] - 1):
+        c = np.int64(chunk)
         done[c], code[c] = chunk_steps(c, first, n_max, step0, particles, base, NeighbourLists(ff, fb, ref),
                                        Law(law_ff, law_fb), settings, work, meeting, max_spins)
 
@@ -268,8 +273,8 @@ def _steps_region(steps, particles, base, ff, fb, ref, law_ff, law_fb, settings,
 @njit(cache=True, parallel=True)
 def _scan_region(x, base, geometry, grid, scan):
     """The rows of the list build, an equal share per thread (``partition.scan_chunk``)."""
-    for c in prange(scan[0].shape[0] - 1):
-        scan_chunk(x, base, geometry, grid, scan, c)
+    for chunk in prange(scan[0].shape[0] - 1):
+        scan_chunk(x, base, geometry, grid, scan, np.int64(chunk))
 
 
 @njit(cache=True)
@@ -365,8 +370,8 @@ def contact_table_chunks(particles, base, ff, fb, law_ff, law_fb, stamp, scratch
     for c in prange(n_chunks):
         s0 = starts[c, 0]
         table_segment(particles, particles.x, ff, law_ff, selection.ff, s0, s0 + selection.counts[c, 0],
-                      first[c, 0], False, stamp, scratch[c], table)
+                      first[c, 0], np.bool_(False), stamp, scratch[c], table)
         s0 = starts[c, 1]
         table_segment(particles, base, fb, law_fb, selection.fb, s0, s0 + selection.counts[c, 1], first[c, 1],
-                      True, stamp, scratch[c], table)
+                      np.bool_(True), stamp, scratch[c], table)
     return k

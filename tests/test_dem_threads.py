@@ -40,11 +40,13 @@ def _lattice(seed=7):
 def _exchange(data, seen, rounds, sync_array, split):
     """Each thread publishes its round number, meets the other (a barrier, or with ``split``
     the two halves of a split barrier), reads the other's; a barrier ends the round."""
+    # (typed arguments, as the engine passes them: literals would compile other specialisations)
+    n_chunks, max_spins = np.int64(2), np.int64(1 << 40)
     for c in prange(2):
-        if not sync.handshake(sync_array, 2, 1 << 40):
+        if not sync.handshake(sync_array, n_chunks, max_spins):
             seen[c] = -1
             continue
-        generation = 0
+        generation = np.int64(0)
         wrong = 0
         for r in range(1, rounds + 1):
             data[8 * c] = r
@@ -52,16 +54,17 @@ def _exchange(data, seen, rounds, sync_array, split):
                 sync.arrive(sync_array)
                 sync.wait_for_arrivals(sync_array, 2 * r)
             else:
-                generation = sync.barrier(sync_array, 2, generation)
+                generation = sync.barrier(sync_array, n_chunks, generation)
             wrong += data[8 * (1 - c)] != r
-            generation = sync.barrier(sync_array, 2, generation)
+            generation = sync.barrier(sync_array, n_chunks, generation)
         seen[c] = wrong
 
 
 @njit
 def _serial_handshakes(sync_array, max_spins):
     """Two 'threads' that run one after the other (what a single numba thread does)."""
-    return sync.handshake(sync_array, 2, max_spins), sync.handshake(sync_array, 2, max_spins)
+    n_chunks = np.int64(2)
+    return sync.handshake(sync_array, n_chunks, max_spins), sync.handshake(sync_array, n_chunks, max_spins)
 
 
 @two_threads
@@ -93,7 +96,7 @@ def test_interior_particles_receive_no_forces_from_lower_chunks(n_chunks):
     system = DEMSystem(x[order], xb, box, (0.0, 0.0, -1.0), velocities=v[order], n_threads=1)
     ff = system.neighbour_lists.ff
     split = np.linspace(0, x.shape[0], n_chunks + 1).astype(np.int64)
-    interior = threaded.interior_starts(split, ff.off, ff.j)
+    interior = threaded.interior_starts(split, ff.off.copy(), ff.j.copy())
     row_chunk = np.searchsorted(split[1:], ff.i, side="right")
     partner_chunk = np.searchsorted(split[1:], ff.j, side="right")
     for c in range(n_chunks):
@@ -197,7 +200,7 @@ def test_each_step_consumes_every_force_a_thread_adds_to_the_other_chunk(persist
         assert threads.driver == ("persistent" if persistent else "regions")
         assert not any(buffer.any() for buffer in threads.force_buffers)
         ff, split = threads.neighbour_lists.ff, threads.work_split
-        interior = threaded.interior_starts(split, ff.off, ff.j)
+        interior = threaded.interior_starts(split.copy(), ff.off.copy(), ff.j.copy())
         assert interior[1] > split[1]  # the upper chunk has particles the lower one reaches
     assert threads.n_rebuilds >= 2
     for name in ("positions", "velocities", "angular_velocities"):
@@ -344,3 +347,40 @@ def test_threads_take_the_same_decisions_in_any_interleaving(monkeypatch, pick):
     assert system.driver == "persistent"
     assert schedule.regions > STEPS // 10  # a rebuild decided every few steps
     _states_equal(system, reference)
+
+
+def _engine_dispatchers():
+    """Every numba dispatcher of the engine modules and the coarse-graining kernels."""
+    import dem_reference.coarse_graining.moments as moments
+    from dem_reference import contact, kernels, partition
+    for module in (contact, kernels, partition, sync, threaded, moments):
+        for name, obj in vars(module).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher):
+                yield f"{module.__name__}.{name}", obj
+
+
+def test_each_kernel_is_compiled_once_per_kind_of_argument():
+    """Compiling costs minutes of every cold run (the suite's largest item): a kernel must not
+    be compiled again for a literal integer, an unsigned prange index or a read-only copy of
+    an argument it also gets as a typed, writable (or always read-only) array."""
+    x, xb, box, v = _lattice()
+    for n_threads, driver in ((1, None), (2, "persistent"), (2, "regions")):
+        if n_threads > numba.config.NUMBA_NUM_THREADS:
+            continue
+        system = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), velocities=5.0 * v, n_threads=n_threads, driver=driver)
+        system.run(30)
+        system.snapshot()
+        system.snapshot_view()
+        system.energies()
+    problems = []
+    for name, dispatcher in _engine_dispatchers():
+        signatures = dispatcher.signatures
+        for signature in signatures:
+            for position, arg in enumerate(signature):
+                if isinstance(arg, numba.types.IntegerLiteral) or arg == numba.types.uint64:
+                    problems.append(f"{name} argument {position}: {arg}")
+        for position in range(len(signatures[0]) if signatures else 0):
+            kinds = {s[position].mutable for s in signatures if isinstance(s[position], numba.types.Array)}
+            if kinds == {True, False}:
+                problems.append(f"{name} argument {position}: read-only and writable arrays")
+    assert not problems, "; ".join(sorted(set(problems)))

@@ -19,7 +19,7 @@ import numpy as np
 
 from rheology.base import check_number
 
-from ..snapshot import SnapshotView
+from ..snapshot import SnapshotView, read_only
 from . import moments as mo
 from .fields import profile_fields
 from .kernels import SMALL_SEGMENT, get_kernel
@@ -404,7 +404,7 @@ class CoarseGraining:
             # system's invariants hold — no conversions, no O(N + M) pass (per-snapshot cost)
             self._check_frame(snapshot)
             contacts = snapshot.contacts
-            return (snapshot.positions[:, 2].copy(), snapshot.velocities, contacts.i, contacts.j,
+            return (read_only(snapshot.positions[:, 2].copy()), snapshot.velocities, contacts.i, contacts.j,
                     contacts.is_base, contacts.force, contacts.branch)
         try:
             positions = np.asarray(snapshot.positions, dtype=float)
@@ -435,6 +435,9 @@ class CoarseGraining:
         positions, velocities, force, branch = (np.ascontiguousarray(a) for a in
                                                 (positions, velocities, force, branch))
         is_base = np.ascontiguousarray(is_base)
+        # (in the read-only form of a DEMSystem's view: one compilation of each kernel)
+        positions, velocities, ci, cj, is_base, force, branch = (
+            read_only(a) for a in (positions, velocities, ci, cj, is_base, force, branch))
         code, index = mo.check_snapshot(positions, velocities, ci, cj, is_base, force, branch,
                                         1e-9 * max(1.0, abs(self.params.z_min), abs(self.params.z_max)))
         if code:
@@ -448,8 +451,7 @@ class CoarseGraining:
                    "(branch = r_i - r_j; contact {index})",
             }[code].format(index=index))
         self._check_frame(snapshot)
-        return (np.ascontiguousarray(positions[:, 2]), velocities, ci, cj, is_base, force,
-                branch)
+        return (read_only(positions[:, 2].copy()), velocities, ci, cj, is_base, force, branch)
 
     def _check_frame(self, snapshot) -> None:
         """The snapshot's box, particle mass and diameter are the coarse graining's (only the
@@ -501,7 +503,7 @@ class CoarseGraining:
         r[:] = (min(r[0], float(diameters.min(initial=r[0]))),
                 max(r[1], float(diameters.max(initial=r[1]))),
                 min(r[2], float(masses.min(initial=r[2]))), max(r[3], float(masses.max(initial=r[3]))))
-        return masses, math.pi / 6 * diameters**3
+        return read_only(masses), read_only(math.pi / 6 * diameters**3)
 
     def accumulate(self, snapshot) -> None:
         """Add one snapshot to the time average (Eq 32), for all widths at once.

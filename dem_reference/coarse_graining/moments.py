@@ -273,15 +273,15 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
         if base:
             jt, dt = _locate(z_end, z_lo, inv_b, nb)
             if 0 <= jt < nb:
-                _add_moments(w_moments, jt, dt, (fx, fy, fz), 1.0, Q_TRACTION)
+                _add_moments(w_moments, jt, dt, (fx, fy, fz), 1.0, np.int64(Q_TRACTION))
         if abs(bz) < small_segment:
             jm, dm = _locate(zi - 0.5 * bz, z_lo, inv_b, nb)
             if 0 <= jm < nb:
                 _add_moments(s_moments, jm, dm, stress, 1.0, offset)
-                _add_moments(s_moments, jm, dm, fabric, 1.0, C_FABRIC)
+                _add_moments(s_moments, jm, dm, fabric, 1.0, np.int64(C_FABRIC))
                 scale = bz * bz / 24.0
                 _add_moments(d2_moments, jm, dm, stress, scale, offset)
-                _add_moments(d2_moments, jm, dm, fabric, scale, C_FABRIC)
+                _add_moments(d2_moments, jm, dm, fabric, scale, np.int64(C_FABRIC))
             continue
         # base contact: the particle-centre end point joins the particle's other charges
         # (deposited once per particle by ``gather_particles``), the contact point is
@@ -294,13 +294,13 @@ def scatter_contacts(z, contact_i, contact_j, is_base, force, branch, particle_v
         # reference counting (atomic increfs and decrefs) per call on this per-contact path
         jp, dp = _locate(zi, z_lo, inv_b, nb)
         if 0 <= jp < nb:
-            _add_moments(g_base, jp, dp, stress, -inverse, 0)
+            _add_moments(g_base, jp, dp, stress, -inverse, np.int64(0))
         elif jp < 0:
             add_scaled(steps, C_BASE, -inverse, stress)
         jp, dp = _locate(z_end, z_lo, inv_b, nb)
         if 0 <= jp < nb:
-            _add_moments(g_base, jp, dp, stress, inverse, 0)
-            _add_moments(g_flow, jp, dp, fabric, inverse, C_FABRIC)
+            _add_moments(g_base, jp, dp, stress, inverse, np.int64(0))
+            _add_moments(g_flow, jp, dp, fabric, inverse, np.int64(C_FABRIC))
         elif jp < 0:
             add_scaled(steps, C_BASE, inverse, stress)
             add_scaled(steps, C_FABRIC, inverse, fabric)
@@ -373,7 +373,7 @@ def accumulate_fluctuations(z, fluctuation, mass, z_lo, inv_b, moments):
             continue
         ux, uy, uz = fluctuation[i, 0], fluctuation[i, 1], fluctuation[i, 2]
         _add_moments(moments, j, delta, (ux * ux, uy * uy, uz * uz, ux * uy, ux * uz, uy * uz),
-                     per_particle(mass, i), 0)
+                     per_particle(mass, i), np.int64(0))
 
 
 @njit(parallel=True, cache=True)

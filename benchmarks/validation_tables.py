@@ -8,6 +8,10 @@ depth). Bulk points follow ``rheology.calibration.BulkSelection`` (Sec. V C).
 
     python benchmarks/validation_tables.py            # the shipped dataset
     python benchmarks/validation_tables.py FILES...   # other profile files
+
+With ``--compare DIR/comparison.json`` (of ``chute compare --output DIR``) it prints instead the
+DEM-versus-continuum tables: flow rate, surface velocity and bulk I of the DEM and each model's
+relative error, and each model's velocity profile error.
 """
 
 from __future__ import annotations
@@ -68,10 +72,49 @@ def run_tables(path) -> tuple[dict, dict]:
     return medians, boundary
 
 
+#: Column titles of the comparison tables, per chute compare variant label.
+SHORT_NAMES = {"non-local (calibrated)": "non-local (cal.)", "anisotropic (calibrated)": "aniso (cal.)",
+               "mu(I) (calibrated)": "μ(I) (cal.)", "non-local (paper)": "non-local (paper)",
+               "anisotropic (paper)": "aniso (paper)", "mu(I) (paper)": "μ(I) (paper)"}
+
+
+def comparison_tables(path) -> None:
+    """Print the DEM-versus-continuum tables of a chute compare comparison.json."""
+    import json
+
+    with open(path) as handle:
+        document = json.load(handle)
+    runs = document["inclinations"]
+    labels = [label for label in SHORT_NAMES if label in runs[0]["models"]]
+
+    def run_name(run):
+        n_flow = round(run["mass"] * 50.0)  # the reference runs' 10 d × 5 d base
+        return f"{run['theta_deg']:g}°, N = {n_flow}"
+
+    for key, title, digits in (("flow_rate", "q = ∫ρu dz", 4), ("surface_velocity", "u_s", 4),
+                               ("bulk_inertial_number", "bulk I", 4)):
+        print(f"| run | {title}: DEM | " + " | ".join(SHORT_NAMES[label] for label in labels) + " |")
+        print("|---|---|" + "---|" * len(labels))
+        for run in runs:
+            cells = [f"{100 * run['models'][label][f'relative_error_{key}']:+.1f}%".replace("-", "−")
+                     for label in labels]
+            print(f"| {run_name(run)} | {run['dem'][key]:.{digits}g} | " + " | ".join(cells) + " |")
+        print()
+    print("| run | " + " | ".join(SHORT_NAMES[label] for label in labels) + " |")
+    print("|---|" + "---|" * len(labels))
+    for run in runs:
+        cells = [f"{100 * run['models'][label]['profile_error']:.1f}%" for label in labels]
+        print(f"| {run_name(run)} | " + " | ".join(cells) + " |")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="*", help="profile files (default: the shipped dataset)")
+    parser.add_argument("--compare", metavar="JSON", help="comparison.json of chute compare: print its tables")
     args = parser.parse_args(argv)
+    if args.compare:
+        comparison_tables(args.compare)
+        return 0
     files = args.files
     if not files:
         from dem_reference.reference import reference_files

@@ -124,6 +124,10 @@ class AnisotropicRheology:
 
     coefficients: AnisotropicCoefficients = field(default_factory=AnisotropicCoefficients)
     name: ClassVar[str] = "anisotropic"
+    #: The coefficients of s_D*(I) (Eq 40d: θ1*, θ2*, I0*), which with Λ12 and Δφ set the
+    #: friction (Eq 42b): what a joint non-local fit refits
+    #: (``solver.fluidity_calibration.calibrate_nonlocal(fit_friction=True)``).
+    friction_coefficients: ClassVar[tuple[str, str, str]] = ("theta1_star_deg", "theta2_star_deg", "I0_star")
 
     def __post_init__(self):
         check_coefficients_type("AnisotropicRheology", self.coefficients, AnisotropicCoefficients)

@@ -110,6 +110,9 @@ class MuIRheology:
 
     coefficients: MuICoefficients = field(default_factory=MuICoefficients)
     name: ClassVar[str] = "mu-i"
+    #: The coefficients of the friction law μ(I) (θ1, θ2, I0): what a joint non-local fit
+    #: refits (``solver.fluidity_calibration.calibrate_nonlocal(fit_friction=True)``).
+    friction_coefficients: ClassVar[tuple[str, str, str]] = ("theta1_deg", "theta2_deg", "I0")
 
     def __post_init__(self):
         check_coefficients_type("MuIRheology", self.coefficients, MuICoefficients)

@@ -183,8 +183,8 @@ def _register_compare(subparsers) -> None:
             "the anisotropic model, anisotropic, mu(I)) at each DEM inclination with the DEM's "
             "mass per area, and write a Markdown report, JSON and figures beside the DEM "
             "profiles. The models' coefficients are calibrated on the files (Sec. V C, VI; "
-            "with nu(I); the non-local A and l_b on the velocity profiles and the stopping "
-            "heights) and/or the paper's (--coefficients): by default both for several runs, "
+            "with nu(I); the non-local A, l_b and friction law on the velocity profiles and the "
+            "stopping heights) and/or the paper's (--coefficients): by default both for several runs, "
             "the paper's for a single run. Without files, uses the reference dataset and "
             "stopping heights shipped in dem_reference/data/reference."
         ),
@@ -314,8 +314,11 @@ def _register_calibrate(subparsers) -> None:
                              "velocity profile (default 1; 0: compared, not fitted)")
     parser.add_argument("--nonlocal-around", choices=("calibrated", "paper"), default="calibrated",
                         help="local branch of the non-local fit: the anisotropic model calibrated "
-                             "here (default) or with the paper's coefficients (how the defaults of "
-                             "rheology.NonlocalCoefficients were fitted)")
+                             "here, its friction law refitted with A and l_b (default), or the paper's "
+                             "as it is (how the defaults of rheology.NonlocalCoefficients were fitted)")
+    parser.add_argument("--fixed-friction", action="store_true",
+                        help="with --nonlocal-around calibrated: fit A and l_b only, around the friction "
+                             "law calibrated on the bulk")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.set_defaults(handler=run_calibrate)
 
@@ -344,12 +347,16 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if not args.local_only:
         closure = LinearVolumeFraction.from_fit(result.density)
         observations = [FlowObservation.from_profiles(p, args.width, label) for p, label in loaded]
-        local = AnisotropicRheology(PAPER_ANISOTROPIC if args.nonlocal_around == "paper" else result.anisotropic)
+        around_paper = args.nonlocal_around == "paper"
+        local = AnisotropicRheology(PAPER_ANISOTROPIC if around_paper else result.anisotropic)
+        fit_friction = not (around_paper or args.fixed_friction)
         print("\nfitting the non-local fluidity (one steady solve per run and trial)...", flush=True)
         weight = STOPPING_WEIGHT if args.stopping_weight is None else args.stopping_weight
-        fit = calibrate_nonlocal(observations, local, closure, stopping, stopping_weight=weight)
+        fit = calibrate_nonlocal(observations, local, closure, stopping, stopping_weight=weight,
+                                 fit_friction=fit_friction)
         print(fit.format_table())
-        payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, weight), **fit.to_dict()}
+        payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, weight, fit_friction),
+                               **fit.to_dict()}
     os.makedirs(args.output, exist_ok=True)
     path = os.path.join(args.output, "calibration.json")
     atomic_write_text(path, json.dumps(payload, indent=2, default=float))

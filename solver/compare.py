@@ -162,10 +162,14 @@ class ModelFits:
         Fits made before, ``{fit_key: NonlocalCalibration.to_dict()}``.
     before_fit : callable, optional
         Called without arguments before a fit that is not among ``stored`` starts.
+    fit_friction : bool
+        Fit the local friction law with A and ℓ_b (default; ``calibrate_nonlocal``): the
+        "non-local (calibrated)" model. False keeps the bulk calibration's friction law.
     """
 
-    def __init__(self, observations, closure, stopping=(), stored=None, before_fit=None):
+    def __init__(self, observations, closure, stopping=(), stored=None, before_fit=None, fit_friction=True):
         self.before_fit = before_fit
+        self.fit_friction = bool(fit_friction)
         self.observations = list(observations)
         self.closure = closure
         self.stopping = list(stopping)
@@ -173,10 +177,11 @@ class ModelFits:
         self.nonlocal_fits: dict[str, NonlocalCalibration] = {}
 
     def nonlocal_model(self, local) -> NonlocalRheology:
-        """The non-local model around ``local`` with A and ℓ_b fitted to the runs and the
-        stopping heights (:func:`solver.fluidity_calibration.calibrate_nonlocal`), or the
-        stored fit of exactly this problem (``stored``: {fit_key: to_dict()})."""
-        key = fit_key(self.observations, local, self.closure, self.stopping)
+        """The non-local model around ``local`` with A, ℓ_b (and, with ``fit_friction``, the
+        friction law) fitted to the runs and the stopping heights
+        (:func:`solver.fluidity_calibration.calibrate_nonlocal`), or the stored fit of exactly
+        this problem (``stored``: {fit_key: to_dict()})."""
+        key = fit_key(self.observations, local, self.closure, self.stopping, fit_friction=self.fit_friction)
         if key not in self.nonlocal_fits:
             if key in self.stored:
                 self.nonlocal_fits[key] = NonlocalCalibration.from_dict(self.stored[key], local)
@@ -184,7 +189,7 @@ class ModelFits:
                 if self.before_fit is not None:
                     self.before_fit()
                 self.nonlocal_fits[key] = calibrate_nonlocal(self.observations, local, self.closure,
-                                                             self.stopping)
+                                                             self.stopping, fit_friction=self.fit_friction)
         return self.nonlocal_fits[key].model
 
 
@@ -430,11 +435,17 @@ class Comparison:
                        f"{paper_value_text(paper, paper_error)} |")
         for fit in self.nonlocal_fits:
             c, e = fit.coefficients, fit.errors
+            friction = "".join(f", {name} = {getattr(fit.model.local.coefficients, name):.4g} ± {e[name]:.2g} "
+                               f"(bulk: {fit.around[name]:.4g})" for name in fit.fitted_friction)
             out += ["", f"Non-local fluidity around the calibrated {fit.model.local.name} model "
                     f"(velocity profiles of {len(fit.runs)} runs and {len(fit.stopping)} stopping "
                     f"heights; rms residual {fit.rms:.4f}): A = {c.nonlocal_amplitude:.4g} ± "
                     f"{e['nonlocal_amplitude']:.2g}, ℓ_b = {c.base_fluidity_length:.4g} ± "
-                    f"{e['base_fluidity_length']:.2g} d."]
+                    f"{e['base_fluidity_length']:.2g} d" + friction + "."]
+            if fit.fitted_friction:
+                out += ["The friction law of its local branch is fitted with A and ℓ_b to the velocity "
+                        "profiles (the bulk of such flows is not local); its other coefficients are "
+                        "the bulk calibration's."]
         if self.stopping:
             out += ["", "| θ [deg] | DEM h_stop | " + " | ".join(
                 f"{v.label}" for v in self.variants if isinstance(v.rheology, NonlocalRheology)) + " |",

@@ -1,4 +1,5 @@
-"""Calibration of the non-local coefficients (A, ℓ_b) from steady DEM profiles and h_stop(θ).
+"""Calibration of the non-local coefficients (A, ℓ_b; optionally the local friction law) from
+steady DEM profiles and h_stop(θ).
 
 The local branch (μ(I) or the anisotropic model, and the density closure ν(I)) is given —
 typically calibrated on the bulk of the same runs (``rheology.calibration``). The non-local
@@ -10,6 +11,12 @@ coefficients are then fitted by least squares (``scipy.optimize.least_squares``)
 - the stopping heights: residuals h_stop,model(θ)/h_stop,DEM(θ) − 1, one per inclination (F5 of
   ``rheology.fluidity`` against the DEM brackets of ``dem_reference.stopping``).
 
+With ``fit_friction`` the local friction law's three coefficients (θ1, θ2, I0 of Eq 41, or θ1*,
+θ2*, I0* of Eq 40d) are fitted as well, starting from the bulk calibration's. In flows a few
+h_stop deep the non-local term is felt across the whole layer, so the friction fitted to their
+bulk points with a local model is not the local branch of the non-local one; the normal-stress
+coefficients and ν(I) stay as calibrated on the bulk.
+
 Every model run holds the DEM run's mass per unit base area (:func:`solver.holdup.solve_steady_for_mass`).
 Standard errors come from the Jacobian at the optimum, σ² (JᵀJ)⁻¹ with σ² the residual variance
 per degree of freedom; neighbouring profile points are not independent, so they are lower bounds.
@@ -17,6 +24,7 @@ per degree of freedom; neighbouring profile points are not independent, so they 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, Iterable, Sequence
@@ -27,6 +35,7 @@ from scipy.optimize import least_squares
 
 from rheology.base import check_number
 from rheology.calibration import profile_points, surface_height
+from rheology.errors import NoSteadyFlowError
 from rheology.fluidity import NonlocalCoefficients, NonlocalRheology
 from rheology.profiles import Profiles
 
@@ -41,6 +50,8 @@ __all__ = ["FlowObservation", "StoppingObservation", "RunFit", "NonlocalCalibrat
 #: Fitted coefficients and their bounds.
 PARAMETERS = ("nonlocal_amplitude", "base_fluidity_length")
 BOUNDS = ((1e-3, 0.0), (10.0, 50.0))
+#: Bounds of the friction law's (θ1 in degrees, θ2 − θ1 in degrees, I0) in a joint fit.
+FRICTION_BOUNDS = ((1.0, 0.5, 1e-3), (45.0, 44.0, 10.0))
 #: Elements (P2) of every solve inside the fit (the flow rate differs from that of 200 elements
 #: by far less than the DEM runs' statistical noise).
 CALIBRATION_ELEMENTS = 60
@@ -148,6 +159,11 @@ class NonlocalCalibration:
     stopping : tuple of (theta_deg, DEM h_stop, DEM half-width, model h_stop)
     rms : float
         Root mean square of the residuals.
+    around : dict
+        Coefficients of the local model the fit was given (``model.local``'s, unless the
+        friction law was fitted).
+    fitted_friction : tuple of str
+        The local friction coefficients that were fitted (empty: the local model as given).
     """
 
     model: NonlocalRheology
@@ -155,6 +171,8 @@ class NonlocalCalibration:
     runs: tuple
     stopping: tuple
     rms: float
+    around: dict = dataclasses.field(default_factory=dict)
+    fitted_friction: tuple = ()
 
     @property
     def coefficients(self) -> NonlocalCoefficients:
@@ -163,6 +181,8 @@ class NonlocalCalibration:
     def to_dict(self) -> dict[str, Any]:
         return {"coefficients": self.coefficients.to_dict(), "errors": dict(self.errors),
                 "local": self.model.local.name, "local_coefficients": self.model.local.coefficients.to_dict(),
+                "around": dict(self.around or self.model.local.coefficients.to_dict()),
+                "fitted_friction": list(self.fitted_friction),
                 "runs": [r.to_dict() for r in self.runs],
                 "stopping": [dict(zip(("theta_deg", "dem_height", "dem_half_width", "model_height"), s))
                              for s in self.stopping],
@@ -170,22 +190,31 @@ class NonlocalCalibration:
 
     @classmethod
     def from_dict(cls, data, local) -> "NonlocalCalibration":
-        """Inverse of :meth:`to_dict` around the local model ``local`` (whose coefficients must
-        be the stored ones to :data:`KEY_DIGITS` significant digits)."""
-        if _key_digits(local.coefficients.to_dict()) != _key_digits(dict(data["local_coefficients"])):
+        """Inverse of :meth:`to_dict` for a fit given the local model ``local`` (whose
+        coefficients must be the stored ``around`` ones to :data:`KEY_DIGITS` significant
+        digits)."""
+        around = dict(data.get("around", data["local_coefficients"]))
+        if _key_digits(local.coefficients.to_dict()) != _key_digits(around):
             raise ValueError("NonlocalCalibration.from_dict: the stored fit was made around other "
                              "local coefficients")
-        model = NonlocalRheology(local, NonlocalCoefficients.from_dict(dict(data["coefficients"])))
+        fitted = tuple(data.get("fitted_friction", ()))
+        stored_local = dict(data["local_coefficients"])
+        fitted_local = _with_friction(local, fitted, [stored_local[n] for n in fitted]) if fitted else local
+        model = NonlocalRheology(fitted_local, NonlocalCoefficients.from_dict(dict(data["coefficients"])))
         runs = tuple(RunFit(**run) for run in data["runs"])
         stopping = tuple((s["theta_deg"], s["dem_height"], s["dem_half_width"], s["model_height"])
                          for s in data["stopping"])
-        return cls(model, dict(data["errors"]), runs, stopping, float(data["rms"]))
+        return cls(model, dict(data["errors"]), runs, stopping, float(data["rms"]), around, fitted)
 
     def format_table(self) -> str:
         c = self.coefficients
         lines = [f"non-local fluidity around {self.model.local.name} (rms residual {self.rms:.4f})",
                  f"  A   = {c.nonlocal_amplitude:.4f} ± {self.errors['nonlocal_amplitude']:.4f}",
                  f"  ℓ_b = {c.base_fluidity_length:.4f} ± {self.errors['base_fluidity_length']:.4f} d"]
+        local = self.model.local.coefficients
+        for name in self.fitted_friction:
+            lines.append(f"  {name} = {getattr(local, name):.4f} ± {self.errors[name]:.4f} "
+                         f"(from {self.around[name]:.4f})")
         for theta, h, dh, hm in self.stopping:
             lines.append(f"  h_stop({theta:g}°): DEM {h:.2f} ± {dh:.2f}, model {hm:.2f} ({hm / h - 1:+.1%})")
         return "\n".join(lines)
@@ -217,20 +246,36 @@ def _check_closure(closure):
 FIT_START = NonlocalCoefficients(nonlocal_amplitude=0.9, base_fluidity_length=1.0)
 
 
+def _friction_names(local) -> tuple[str, str, str]:
+    names = getattr(type(local), "friction_coefficients", None)
+    if names is None or not dataclasses.is_dataclass(local):
+        raise ValueError(f"calibrate_nonlocal: fit_friction needs a local model that names its friction "
+                         f"coefficients (friction_coefficients), {type(local).__name__} does not")
+    return names
+
+
+def _with_friction(local, names, values):
+    """``local`` with its friction-law coefficients ``names`` set to ``values`` (validated)."""
+    coefficients = dataclasses.replace(local.coefficients, **dict(zip(names, (float(v) for v in values))))
+    return dataclasses.replace(local, coefficients=coefficients)
+
+
 def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
                        stopping: Iterable[StoppingObservation] = (), *,
                        initial: NonlocalCoefficients | None = None,
                        fixed_base_fluidity_length: float | None = None,
+                       fit_friction: bool = False,
                        stopping_weight: float = STOPPING_WEIGHT,
                        n_elements: int = CALIBRATION_ELEMENTS) -> NonlocalCalibration:
-    """Fit A (and ℓ_b unless fixed) to the runs and stopping heights (module docstring).
+    """Fit A (and ℓ_b unless fixed; and the local friction law if ``fit_friction``) to the runs
+    and stopping heights (module docstring).
 
     Parameters
     ----------
     observations : sequence of FlowObservation
         Steady DEM runs.
     local : rheology.Rheology
-        The local branch (fixed).
+        The local branch: fixed, or the start of its friction coefficients (``fit_friction``).
     closure : ConstantVolumeFraction or LinearVolumeFraction
         Density closure of every solve.
     stopping : iterable of StoppingObservation
@@ -238,6 +283,10 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
         Starting point (default :data:`FIT_START`).
     fixed_base_fluidity_length : float, optional
         Keep ℓ_b at this value (0: Kamrin & Henann's g(0) = 0) and fit A alone.
+    fit_friction : bool
+        Also fit the three coefficients of the local friction law (``local.friction_coefficients``:
+        θ1, θ2, I0 of Eq 41, or θ1*, θ2*, I0* of Eq 40d), starting from ``local``'s; the local
+        model's other coefficients (normal stresses) stay as given.
     stopping_weight : float
         Weight of each stopping-height residual against one run's profile residual (>= 0;
         0: the stopping heights are only compared, not fitted).
@@ -255,6 +304,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
         raise ValueError("calibrate_nonlocal: no DEM runs given")
     check_number("stopping_weight", stopping_weight, low=0.0, owner="calibrate_nonlocal")
     _check_closure(closure)
+    friction = _friction_names(local) if fit_friction else ()
     start = FIT_START if initial is None else initial
     probe = NonlocalRheology(local, start)  # validates the local model
     fit_ell = fixed_base_fluidity_length is None
@@ -262,27 +312,51 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
         probe = probe.with_coefficients(base_fluidity_length=float(fixed_base_fluidity_length))
         start = probe.coefficients
     names = PARAMETERS if fit_ell else PARAMETERS[:1]
-    x0 = np.array([getattr(start, n) for n in names])
-    lower = np.array(BOUNDS[0][:len(names)])
-    upper = np.array(BOUNDS[1][:len(names)])
+    x0 = [getattr(start, n) for n in names]
+    lower, upper = list(BOUNDS[0][:len(names)]), list(BOUNDS[1][:len(names)])
+    if friction:
+        # fitted as (θ1, θ2 − θ1, I0): the bounds then keep θ1 < θ2
+        t1, t2, i0 = (getattr(local.coefficients, n) for n in friction)
+        x0 += [t1, t2 - t1, i0]
+        lower += list(FRICTION_BOUNDS[0])
+        upper += list(FRICTION_BOUNDS[1])
+    x0, lower, upper = np.array(x0), np.array(lower), np.array(upper)
+    n_nonlocal = len(names)
 
     def model_of(x):
-        return probe.with_coefficients(**dict(zip(names, (float(v) for v in x))))
+        base = local
+        if friction:
+            t1, gap, i0 = x[n_nonlocal:]
+            base = _with_friction(local, friction, (t1, t1 + gap, i0))
+        return NonlocalRheology(base, dataclasses.replace(probe.coefficients,
+                                                          **dict(zip(names, (float(v) for v in x[:n_nonlocal])))))
 
     heights = [None] * len(observations)  # the last height of each run: a close start
 
     def residuals(x):
-        model = model_of(x)
+        try:
+            model = model_of(x)
+        except ValueError:  # a trial friction law that the local model refuses
+            model = None
         out = []
         for k, obs in enumerate(observations):
-            problem = ChuteProblem(obs.theta_deg, 1.0, model, density=closure, n_elements=n_elements)
-            profile = solve_steady_for_mass(problem, obs.mass, height_guess=heights[k])
+            try:
+                if model is None:
+                    raise NoSteadyFlowError("no model")
+                problem = ChuteProblem(obs.theta_deg, 1.0, model, density=closure, n_elements=n_elements)
+                profile = solve_steady_for_mass(problem, obs.mass, height_guess=heights[k])
+            except NoSteadyFlowError:
+                # (a trial friction law without a steady flow at this inclination): the run
+                # counts as missed entirely, as by a layer at rest
+                out.append(np.full(obs.z.size, -1.0 / math.sqrt(obs.z.size)))
+                continue
             heights[k] = profile.height
             u_model = np.interp(obs.z, profile.z, profile.u, right=profile.u[-1])
             norm = float(np.sqrt(np.mean(obs.u ** 2)))
             out.append((u_model - obs.u) / (norm * math.sqrt(obs.z.size)))
         for s in stopping:
-            out.append(np.array([stopping_weight * (model.stopping_height(s.theta_deg) / s.height - 1.0)]))
+            relative = 1.0 if model is None else model.stopping_height(s.theta_deg) / s.height - 1.0
+            out.append(np.array([stopping_weight * relative]))
         return np.concatenate(out)
 
     result = least_squares(residuals, np.clip(x0, lower, upper), bounds=(lower, upper),
@@ -290,19 +364,24 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     model = model_of(result.x)
     m, p = result.fun.size, result.x.size
     variance = 2.0 * result.cost / max(m - p, 1)
+    # reported parameters: the fitted ones, with θ2 = θ1 + (θ2 − θ1)
+    reported = list(names) + list(friction)
+    transform = np.eye(p)
+    if friction:
+        transform[n_nonlocal + 1, n_nonlocal] = 1.0
     try:
-        covariance = np.linalg.inv(result.jac.T @ result.jac) * variance
+        covariance = transform @ np.linalg.inv(result.jac.T @ result.jac) @ transform.T * variance
         errors = np.sqrt(np.abs(np.diag(covariance)))
     except np.linalg.LinAlgError:
         errors = np.full(p, math.inf)
-    error_map = {n: float(e) for n, e in zip(names, errors)}
+    error_map = {n: float(e) for n, e in zip(reported, errors)}
     if not fit_ell:
         error_map["base_fluidity_length"] = 0.0
     runs = tuple(predict_observation(model, obs, closure)[1] for obs in observations)
     stopping_table = tuple((s.theta_deg, s.height, s.half_width, model.stopping_height(s.theta_deg))
                            for s in stopping)
     return NonlocalCalibration(model, error_map, runs, stopping_table,
-                               float(np.sqrt(np.mean(result.fun ** 2))))
+                               float(np.sqrt(np.mean(result.fun ** 2))), local.coefficients.to_dict(), friction)
 
 
 @dataclass(frozen=True)
@@ -377,9 +456,10 @@ def _key_digits(value):
 
 
 def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: Sequence[StoppingObservation],
-            stopping_weight: float = STOPPING_WEIGHT) -> str:
+            stopping_weight: float = STOPPING_WEIGHT, fit_friction: bool = False) -> str:
     """A digest of everything :func:`calibrate_nonlocal` depends on (the runs' data, the local
-    model, the closure, the stopping heights), to recognise a stored fit of the same problem."""
+    model, the closure, the stopping heights, what is fitted), to recognise a stored fit of the
+    same problem."""
     import hashlib
     import json
 
@@ -393,6 +473,6 @@ def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: S
     digest.update(json.dumps({"local": local.name, "coefficients": _key_digits(local.coefficients.to_dict()),
                               "closure": [type(closure).__name__, _key_digits(asdict(closure))],
                               "stopping": [[s.theta_deg, s.height, s.half_width] for s in stopping],
-                              "stopping_weight": float(stopping_weight)},
+                              "stopping_weight": float(stopping_weight), "fit_friction": bool(fit_friction)},
                              sort_keys=True).encode())
     return digest.hexdigest()

@@ -11,6 +11,7 @@ import pytest
 
 from rheology import AnisotropicCoefficients, AnisotropicRheology, MuICoefficients, MuIRheology
 from rheology.calibration import (
+    PAPER_ANISOTROPIC,
     BulkSelection,
     CalibrationError,
     DensityFit,
@@ -250,3 +251,34 @@ def test_chute_calibrate_command(tmp_path, capsys):
     # a single inclination: one clear line, exit code 2
     assert main(["calibrate", paths[0], "--output", str(out), "--no-figures"]) == 2
     assert "distinct inclinations" in capsys.readouterr().err
+
+
+def test_chute_calibrate_fits_the_friction_law_with_the_nonlocal_coefficients_unless_told(tmp_path, capsys,
+                                                                                         monkeypatch):
+    import solver.fluidity_calibration as fluidity_calibration
+    from solver.cli import main
+
+    paths = []
+    for i, profiles in enumerate(_profiles(AnisotropicRheology(TRUE_ANISOTROPIC), noise=0.01, seed0=90)):
+        paths.append(str(tmp_path / f"run{i}.h5"))
+        profiles.write(paths[-1])
+    asked = []
+
+    class Fit:  # what the command uses of a NonlocalCalibration
+        def format_table(self):
+            return "fit"
+
+        def to_dict(self):
+            return {}
+
+    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
+        asked.append((options["fit_friction"], local.coefficients))
+        return Fit()
+
+    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    for flags in ([], ["--fixed-friction"], ["--nonlocal-around", "paper"]):
+        assert main(["calibrate", *paths, "--output", str(tmp_path / "out"), "--no-figures", *flags]) == 0
+    capsys.readouterr()
+    assert [fit_friction for fit_friction, _ in asked] == [True, False, False]
+    bulk = calibrate(paths).anisotropic
+    assert asked[0][1] == bulk and asked[1][1] == bulk and asked[2][1] == PAPER_ANISOTROPIC

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
@@ -92,10 +93,16 @@ def test_the_stored_nonlocal_fit_is_the_fit_of_the_shipped_data(shipped):
     # same data and code it stays there, far inside the standard errors (0.1 of them; the
     # optimiser's stopping point and the last bits of the solves are all that differ)
     start = NonlocalCoefficients(**stored["coefficients"])
-    fresh = calibrate_nonlocal(observations, AnisotropicRheology(calibration.anisotropic), closure,
-                               initial=start)
+    friction = stored["fitted_friction"]
+    assert tuple(friction) == AnisotropicRheology.friction_coefficients
+    local = AnisotropicRheology(dataclasses.replace(calibration.anisotropic,
+                                                    **{n: stored["local_coefficients"][n] for n in friction}))
+    fresh = calibrate_nonlocal(observations, local, closure, initial=start, fit_friction=True)
     for name in ("nonlocal_amplitude", "base_fluidity_length"):
         assert abs(getattr(fresh.coefficients, name) - stored["coefficients"][name]) <= 0.1 * stored["errors"][name]
+    for name in friction:
+        found = getattr(fresh.model.local.coefficients, name)
+        assert abs(found - stored["local_coefficients"][name]) <= 0.1 * stored["errors"][name]
 
 
 def test_shipped_data_are_steady_chute_flows(shipped):

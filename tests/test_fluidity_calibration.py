@@ -5,11 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from rheology import AnisotropicRheology, NonlocalCoefficients, NonlocalRheology
+from rheology import AnisotropicRheology, MuICoefficients, MuIRheology, NonlocalCoefficients, NonlocalRheology
 from solver import ChuteProblem, LinearVolumeFraction
 from solver.fluidity_calibration import (
     PAPER_STOPPING_LAW,
     FlowObservation,
+    NonlocalCalibration,
     StoppingObservation,
     calibrate_nonlocal,
     fit_stopping_law,
@@ -46,11 +47,42 @@ def test_calibration_recovers_the_generating_coefficients():
     assert fixed.coefficients.base_fluidity_length == 0.0 and fixed.rms > 10 * fit.rms
 
 
+def test_joint_fit_recovers_the_friction_law_and_the_nonlocal_coefficients():
+    # data of a non-local model whose local friction law is not the one the fit starts from
+    true_local = MuIRheology(MuICoefficients(theta1_deg=20.5, theta2_deg=35.0, I0=0.45))
+    model = NonlocalRheology(true_local, TRUE)
+    runs = [_observation(model, theta, mass, f"{theta}-{mass}")
+            for theta, mass in ((22, 24.0), (24, 9.0), (26, 7.0), (28, 12.0))]
+    start = MuIRheology(MuICoefficients(theta1_deg=20.0, theta2_deg=38.0, I0=0.55))
+    fit = calibrate_nonlocal(runs, start, CLOSURE, n_elements=60, fit_friction=True,
+                             initial=NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=0.8))
+    found = fit.model.local.coefficients
+    # noise-free data of the same solver: the truth, up to the solver's tolerance
+    assert found.theta1_deg == pytest.approx(20.5, abs=1e-2)
+    assert found.theta2_deg == pytest.approx(35.0, abs=5e-2)
+    assert found.I0 == pytest.approx(0.45, rel=1e-2)
+    assert fit.coefficients.nonlocal_amplitude == pytest.approx(0.6, rel=1e-2)
+    assert fit.fitted_friction == MuIRheology.friction_coefficients
+    assert set(fit.errors) == {"nonlocal_amplitude", "base_fluidity_length", "theta1_deg", "theta2_deg", "I0"}
+    assert all(run.profile_error < 1e-3 for run in fit.runs)
+    # the stored form gives back the fitted model, given the local model it started from
+    again = NonlocalCalibration.from_dict(fit.to_dict(), start)
+    assert again.model.local == fit.model.local and again.coefficients == fit.coefficients
+    with pytest.raises(ValueError, match="other local coefficients"):
+        NonlocalCalibration.from_dict(fit.to_dict(), true_local)
+
+
 def test_calibration_refuses_bad_input():
     with pytest.raises(ValueError, match="no DEM runs"):
         calibrate_nonlocal([], LOCAL, CLOSURE)
     with pytest.raises(ValueError, match="closure must be"):
         calibrate_nonlocal([object()], LOCAL, 0.58)
+
+    class Bare:  # a local model that does not name its friction coefficients
+        name = "bare"
+
+    with pytest.raises(ValueError, match="friction_coefficients"):
+        calibrate_nonlocal([object()], Bare(), CLOSURE, fit_friction=True)
 
 
 def test_eq2_fit_through_three_stopping_heights():

@@ -363,15 +363,19 @@ def test_each_kernel_is_compiled_once_per_kind_of_argument():
     """Compiling costs minutes of every cold run (the suite's largest item): a kernel must not
     be compiled again for a literal integer, an unsigned prange index or a read-only copy of
     an argument it also gets as a typed, writable (or always read-only) array."""
+    from dem_reference.coarse_graining import CoarseGraining
+
     x, xb, box, v = _lattice()
     for n_threads, driver in ((1, None), (2, "persistent"), (2, "regions")):
         if n_threads > numba.config.NUMBA_NUM_THREADS:
             continue
         system = DEMSystem(x, xb, box, (0.4, 0.0, -0.9), velocities=5.0 * v, n_threads=n_threads, driver=driver)
         system.run(30)
-        system.snapshot()
-        system.snapshot_view()
         system.energies()
+        coarse_graining = CoarseGraining(box=box, z_min=-1.0, z_max=6.0, widths=(0.5,), n_threads=n_threads)
+        coarse_graining.accumulate(system.snapshot())  # a copy
+        coarse_graining.accumulate(system.snapshot_view())  # the no-copy view
+        coarse_graining.fields(0.5)
     problems = []
     for name, dispatcher in _engine_dispatchers():
         signatures = dispatcher.signatures

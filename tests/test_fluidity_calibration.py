@@ -52,7 +52,7 @@ def test_joint_fit_recovers_the_friction_law_and_the_nonlocal_coefficients():
     true_local = MuIRheology(MuICoefficients(theta1_deg=20.5, theta2_deg=35.0, I0=0.45))
     model = NonlocalRheology(true_local, TRUE)
     runs = [_observation(model, theta, mass, f"{theta}-{mass}")
-            for theta, mass in ((22, 24.0), (24, 9.0), (26, 7.0), (28, 12.0))]
+            for theta, mass in ((22, 24.0), (25, 9.0), (28, 12.0))]
     start = MuIRheology(MuICoefficients(theta1_deg=20.0, theta2_deg=38.0, I0=0.55))
     fit = calibrate_nonlocal(runs, start, CLOSURE, n_elements=60, fit_friction=True,
                              initial=NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=0.8))

@@ -462,7 +462,7 @@ def convolve_serial(moments, table, grid_bins, bins_per_range):
     """Single-threaded ``convolve``."""
     out = np.zeros((grid_bins.shape[0], moments.shape[2]))
     for k in range(grid_bins.shape[0]):
-        _convolve_rows(moments, table, grid_bins, bins_per_range, out, k)
+        _convolve_rows(moments, table, grid_bins, bins_per_range, out, np.int64(k))
     return out
 
 
@@ -487,5 +487,6 @@ def convolve(moments, table, grid_bins, bins_per_range):
     """
     out = np.zeros((grid_bins.shape[0], moments.shape[2]))
     for k in prange(grid_bins.shape[0]):
-        _convolve_rows(moments, table, grid_bins, bins_per_range, out, k)
+        # (np.int64: the unsigned prange index would compile a second specialisation)
+        _convolve_rows(moments, table, grid_bins, bins_per_range, out, np.int64(k))
     return out

@@ -60,13 +60,16 @@ def select(x, partner, plist, sel, p_lo, p_hi, d2):
     diameter²); returns their number."""
     ii, jj, shift = plist.i, plist.j, plist.shift
     nc = 0
-    for p in range(p_lo, p_hi):
-        i = ii[p]
-        j = jj[p]
+    for entry in range(p_lo, p_hi):
+        # unsigned indices (here and in the per-contact loops): numba then emits no
+        # negative-index wrap-around for each access
+        p = np.uint64(entry)
+        i = np.uint64(ii[p])
+        j = np.uint64(jj[p])
         dx = x[i, 0] - partner[j, 0] + shift[p, 0]
         dy = x[i, 1] - partner[j, 1] + shift[p, 1]
         dz = x[i, 2] - partner[j, 2]
-        sel[p_lo + nc] = p
+        sel[np.uint64(p_lo + nc)] = entry
         nc += dx * dx + dy * dy + dz * dz < d2
     return nc
 
@@ -77,8 +80,8 @@ def _gather(x, v, w, partner, ii, jj, shift, hist, p, c, s, is_base, alive):
     zero: a new contact); returns r². Arrays, not the structures: the callers take them out
     once, before their loops (read out of a NamedTuple inside the loop, each contact paid
     reference counts)."""
-    i = ii[p]
-    j = jj[p]
+    i = np.uint64(ii[p])
+    j = np.uint64(jj[p])
     dx = x[i, 0] - partner[j, 0] + shift[p, 0]
     dy = x[i, 1] - partner[j, 1] + shift[p, 1]
     dz = x[i, 2] - partner[j, 2]
@@ -116,14 +119,14 @@ def contacts_pass(particles, partner, plist, pair, sel, s0, nc, scratch, fbuf, t
     for b0 in range(s0, s0 + nc, BLOCK):
         m = min(BLOCK, s0 + nc - b0)
         for c in range(m):  # gather
-            p = sel[b0 + c]
+            p = np.uint64(sel[np.uint64(b0 + c)])
             min_rsq = min(min_rsq, _gather(x, v, w, partner, ii, jj, shift, hist, p, c, scratch, is_base,
                                            last[p] == stamp - 1))
             last[p] = stamp
         contact_block(pair, scratch, m)
         for c in range(m):  # scatter
-            p = sel[b0 + c]
-            i = ii[p]
+            p = np.uint64(sel[np.uint64(b0 + c)])
+            i = np.uint64(ii[p])
             hist[p, 0] = scratch[HX, c]
             hist[p, 1] = scratch[HY, c]
             hist[p, 2] = scratch[HZ, c]
@@ -134,7 +137,7 @@ def contacts_pass(particles, partner, plist, pair, sel, s0, nc, scratch, fbuf, t
             tbuf[i, 1] += scratch[TY, c]
             tbuf[i, 2] += scratch[TZ, c]
             if not is_base:
-                j = jj[p]
+                j = np.uint64(jj[p])
                 fbuf[j, 0] -= scratch[FX, c]
                 fbuf[j, 1] -= scratch[FY, c]
                 fbuf[j, 2] -= scratch[FZ, c]

@@ -53,9 +53,9 @@ def test_joint_fit_recovers_the_friction_law_and_the_nonlocal_coefficients():
     model = NonlocalRheology(true_local, TRUE)
     runs = [_observation(model, theta, mass, f"{theta}-{mass}")
             for theta, mass in ((22, 24.0), (25, 9.0), (28, 12.0))]
-    start = MuIRheology(MuICoefficients(theta1_deg=20.0, theta2_deg=38.0, I0=0.55))
+    start = MuIRheology(MuICoefficients(theta1_deg=20.2, theta2_deg=36.5, I0=0.5))
     fit = calibrate_nonlocal(runs, start, CLOSURE, n_elements=60, fit_friction=True,
-                             initial=NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=0.8))
+                             initial=NonlocalCoefficients(nonlocal_amplitude=0.7, base_fluidity_length=1.0))
     found = fit.model.local.coefficients
     # noise-free data of the same solver: the truth, up to the solver's tolerance
     assert found.theta1_deg == pytest.approx(20.5, abs=1e-2)

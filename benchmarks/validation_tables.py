@@ -11,7 +11,8 @@ depth). Bulk points follow ``rheology.calibration.BulkSelection`` (Sec. V C).
 
 With ``--compare DIR/comparison.json`` (of ``chute compare --output DIR``) it prints instead the
 DEM-versus-continuum tables: flow rate, surface velocity and bulk I of the DEM and each model's
-relative error, and each model's velocity profile error.
+relative error, and each model's velocity profile error. Runs are named by θ and
+N = M l_x l_y with the reference runs' 10 d × 5 d base (the file holds M, not the box).
 """
 
 from __future__ import annotations

@@ -340,15 +340,17 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             model = None
         out = []
         for k, obs in enumerate(observations):
+            # a trial friction law without a steady flow at this inclination (or none at all):
+            # the run counts as missed entirely, as by a layer at rest
+            missed = np.full(obs.z.size, -1.0 / math.sqrt(obs.z.size))
+            if model is None:
+                out.append(missed)
+                continue
+            problem = ChuteProblem(obs.theta_deg, 1.0, model, density=closure, n_elements=n_elements)
             try:
-                if model is None:
-                    raise NoSteadyFlowError("no model")
-                problem = ChuteProblem(obs.theta_deg, 1.0, model, density=closure, n_elements=n_elements)
                 profile = solve_steady_for_mass(problem, obs.mass, height_guess=heights[k])
             except NoSteadyFlowError:
-                # (a trial friction law without a steady flow at this inclination): the run
-                # counts as missed entirely, as by a layer at rest
-                out.append(np.full(obs.z.size, -1.0 / math.sqrt(obs.z.size)))
+                out.append(missed)
                 continue
             heights[k] = profile.height
             u_model = np.interp(obs.z, profile.z, profile.u, right=profile.u[-1])

@@ -233,14 +233,19 @@ def test_other_bad_arguments():
         calibrate([42])
 
 
+def _written_profiles(tmp_path) -> list[str]:
+    """Profile files of the anisotropic model with TRUE_ANISOTROPIC (1 % noise), their paths."""
+    paths = []
+    for i, profiles in enumerate(_profiles(AnisotropicRheology(TRUE_ANISOTROPIC), noise=0.01, seed0=90)):
+        paths.append(str(tmp_path / f"run{i}.h5"))
+        profiles.write(paths[-1])
+    return paths
+
+
 def test_chute_calibrate_command(tmp_path, capsys):
     from solver.cli import main
 
-    model = AnisotropicRheology(TRUE_ANISOTROPIC)
-    paths = []
-    for i, profiles in enumerate(_profiles(model, noise=0.01, seed0=90)):
-        paths.append(str(tmp_path / f"run{i}.h5"))
-        profiles.write(paths[-1])
+    paths = _written_profiles(tmp_path)
     out = tmp_path / "out"
     assert main(["calibrate", *paths, "--output", str(out), "--local-only"]) == 0
     printed = capsys.readouterr().out
@@ -258,10 +263,7 @@ def test_chute_calibrate_fits_the_friction_law_with_the_nonlocal_coefficients_un
     import solver.fluidity_calibration as fluidity_calibration
     from solver.cli import main
 
-    paths = []
-    for i, profiles in enumerate(_profiles(AnisotropicRheology(TRUE_ANISOTROPIC), noise=0.01, seed0=90)):
-        paths.append(str(tmp_path / f"run{i}.h5"))
-        profiles.write(paths[-1])
+    paths = _written_profiles(tmp_path)
     asked = []
 
     class Fit:  # what the command uses of a NonlocalCalibration

@@ -16,11 +16,14 @@ fraction of its spheres falls to half its plateau, :func:`rheology.calibration.s
 z = 0 is the top of the base slab). So h of an arrested layer is its deposit height on average,
 and every layer, arrested or flowing, is measured on the same scale.
 
-Bracket. h_low is the thickest arrested layer, h_high the thinnest flowing one. If
-h_low < h_high, h_stop = (h_low + h_high)/2 with half-width (h_high − h_low)/2. Near h_stop the
-outcome is stochastic (a layer may stop while a thinner one keeps flowing): the bracket is then
-the overlap [thinnest flowing, thickest arrested], reported as such (``overlap = True``), with
-its midpoint and half-width. A bracket needs at least one arrested and one flowing layer.
+Bracket. Near h_stop the outcome is stochastic: a seed of one N may stop while another keeps
+flowing, or a layer stop while a thinner one flows. The bracket spans every such N:
+h_low is the thickest N up to which all seeds of every thinner N arrested (the thinnest
+arrested layer if there is none), h_high the thinnest N from which on all seeds of every
+thicker N flowed (the thickest flowing layer if there is none), and h_stop = (h_low + h_high)/2 with half-width (h_high − h_low)/2. If no
+N had mixed outcomes and the arrested layers all lie below the flowing ones, that is the gap
+between the thickest arrested and the thinnest flowing layer; otherwise ``overlap = True``.
+A bracket needs at least one arrested and one flowing layer.
 """
 
 from __future__ import annotations
@@ -270,10 +273,19 @@ def bracket_stopping_height(outcomes: Sequence[StoppingOutcome],
     def height(o):
         return o.mass_per_area / (particle_density * nu_s)
 
-    thickest_arrested = max(height(o) for o in arrested)
-    thinnest_flowing = min(height(o) for o in flowing)
-    overlap = thickest_arrested > thinnest_flowing
-    low, high = sorted((thickest_arrested, thinnest_flowing))
+    by_n: dict[int, list[bool]] = {}
+    for o in outcomes:
+        by_n.setdefault(o.n_flow, []).append(o.flowing)
+    sizes = sorted(by_n)
+    # N up to which every seed of every thinner N stopped, and from which on every seed flowed
+    all_arrested = [n for k, n in enumerate(sizes) if not any(any(by_n[m]) for m in sizes[:k + 1])]
+    all_flowing = [n for k, n in enumerate(sizes) if all(all(by_n[m]) for m in sizes[k:])]
+    reference = {o.n_flow: height(o) for o in outcomes}
+    low = reference[max(all_arrested)] if all_arrested else min(height(o) for o in arrested)
+    high = reference[min(all_flowing)] if all_flowing else max(height(o) for o in flowing)
+    overlap = (len(all_arrested) + len(all_flowing) < len(sizes)
+               or max(height(o) for o in arrested) > min(height(o) for o in flowing))
+    low, high = sorted((low, high))
     h_stop = 0.5 * (low + high)
     return StoppingHeight(theta_deg=float(theta), height=h_stop, half_width=0.5 * (high - low),
                           height_low=low, height_high=high, overlap=overlap,

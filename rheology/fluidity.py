@@ -30,9 +30,10 @@ A → 0, (F1) relaxes to g = g_loc above μ_s and to g = 0 below it: the local m
 So ``NonlocalRheology(AnisotropicRheology())`` combines the non-collinear, anisotropic normal
 stresses of Eqs 40–44 with a non-local shear rate: in a flow the shear stress is τ = μ p with
 μ from the momentum balance and γ̇ = μ g from (F1), and the normal-stress ratios (K, K_y, Δφ,
-Λ12, s_D*) are those of the local model at the flow's actual inertial number. In homogeneous
-steady simple shear (no gradients) the model *is* its local model: ``friction``,
-``inertial_number``, ``pressure`` and ``stress`` are the local model's.
+Λ12, s_D*) are those of the local model at the flow's actual inertial number. Without the
+weakening below (F6), in homogeneous steady simple shear (no gradients) the model *is* its
+local model; ``friction``, ``inertial_number``, ``pressure`` and ``stress`` are always the
+local model's, the weakening's homogeneous flow is :meth:`NonlocalRheology.homogeneous_inertial_number`.
 
 **Boundary conditions** (used by ``solver``; ``docs/theory.md`` discusses the choice):
 zero flux ∂g/∂z = 0 at the free surface, and at the rough base the Robin condition
@@ -52,6 +53,24 @@ linearly unstable when (μ − μ_s) exceeds A² d² k², k the smallest wavenum
 which for ℓ_b = 0 is Kamrin & Henann's h_stop = π A d / (2 √(tan θ − μ_s)). Below h_stop the
 only non-negative steady solution is g = 0 (the layer is arrested); above it a unique positive
 one exists (F1 is of logistic type: concave reaction, c > 0).
+
+**Friction weakening** (optional, ``weakening_friction`` Δμ > 0). Granular friction is
+non-monotonic at small inertial numbers (DeGiuli & Wyart, PNAS 114, 9284, 2017; used for the
+h_stop/h_start hysteresis of chute flows by Edwards, Russell, Johnson & Gray, JFM 875, 1058,
+2019). Its fluidity form adds a term that lowers the friction of the flowing state by up to
+Δμ near I = I_w (``weakening_inertial_number``):
+
+    R(μ, g, p) = (μ − μ_s) g − c(μ, p) g² + Δμ w(I_g/I_w) g,   w(x) = x e^{1−x},   (F6)
+
+with I_g = μ g d √(ρ_p/p) the inertial number of the fluidity, and R the reaction of (F1). The
+homogeneous flowing state at friction μ is the largest root I*(μ) of
+μ − μ_s − S(μ) I + Δμ w(I/I_w) = 0 (:meth:`NonlocalRheology.homogeneous_inertial_number`); it
+exists down to the friction μ_min ≤ μ_s (``friction_bounds[0]``). The term is O(g²) at g = 0,
+so the stability of rest, and with it (F5), is unchanged: (F5) becomes the height h_start
+above which a layer at rest starts to flow (:meth:`NonlocalRheology.starting_height`), while
+a flowing branch exists down to a smaller h_stop (a fold of the steady solutions; computed
+by ``solver.stopping_height``). Between the two, flow and rest are both stable. Δμ = 0 is the
+model above.
 """
 
 from __future__ import annotations
@@ -63,8 +82,9 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import brentq
+from scipy.special import lambertw
 
-from .base import CoefficientsMixin, Rheology, as_friction, check_finite, check_positive
+from .base import CoefficientsMixin, Rheology, as_friction, check_finite, check_number, check_positive
 
 __all__ = ["NonlocalCoefficients", "NonlocalRheology", "PARTICLE_DENSITY"]
 
@@ -97,19 +117,35 @@ class NonlocalCoefficients(CoefficientsMixin):
         ℓ_b (units d), >= 0, of the base condition g(0) = ℓ_b ∂g/∂z(0) (F4); 0 gives g(0) = 0.
     fluidity_time : float
         t₀ of (F1) (units √(d/g)), > 0: the time scale on which g relaxes.
+    weakening_friction : float
+        Δμ of (F6), >= 0: the largest drop of the flowing state's friction; 0 (default)
+        switches the weakening off.
+    weakening_inertial_number : float
+        I_w of (F6), > 0: the inertial number of the largest drop.
     """
 
     nonlocal_amplitude: float = 0.3023
     base_fluidity_length: float = 0.0
     fluidity_time: float = 1.0
+    weakening_friction: float = 0.0
+    weakening_inertial_number: float = 0.1
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "NonlocalCoefficients":
+        """Strict inverse of ``to_dict``, except that a dict without both weakening keys (written
+        before F6 existed) is read as a model without weakening."""
+        if isinstance(values, dict) and not ({"weakening_friction", "weakening_inertial_number"} & set(values)):
+            values = {**values, "weakening_friction": 0.0,
+                      "weakening_inertial_number": cls.weakening_inertial_number}
+        return super().from_dict(values)
 
     def __post_init__(self):
         owner = type(self).__name__
         check_positive(owner, "nonlocal_amplitude", self.nonlocal_amplitude)
-        check_finite(owner, "base_fluidity_length", self.base_fluidity_length)
-        if self.base_fluidity_length < 0.0:
-            raise ValueError(f"{owner}: base_fluidity_length must be >= 0, got {self.base_fluidity_length!r}")
+        check_number("base_fluidity_length", self.base_fluidity_length, low=0.0, owner=owner)
         check_positive(owner, "fluidity_time", self.fluidity_time)
+        check_number("weakening_friction", self.weakening_friction, low=0.0, owner=owner)
+        check_positive(owner, "weakening_inertial_number", self.weakening_inertial_number)
 
 
 def _local_name(local) -> str:
@@ -162,7 +198,8 @@ class NonlocalRheology:
         self._mu_s = mu_s
         self._mu_max = mu_max
         self._slope0 = slope
-        self._slopes: dict[float, float] = {}
+        self._slopes: dict[float, tuple[float, float]] = {}
+        self._mu_min = self._minimum_flowing_friction()
 
     # -- the Rheology protocol (homogeneous steady shear: the local model) -----------------
     @property
@@ -180,7 +217,9 @@ class NonlocalRheology:
 
     @property
     def friction_bounds(self) -> tuple[float, float]:
-        return (self._mu_s, self._mu_max)
+        """(μ_min, μ_max): no homogeneous flowing state at or below μ_min (μ_s without
+        weakening, F6), no steady one at or above the local model's μ_max."""
+        return (self._mu_min, self._mu_max)
 
     @property
     def max_inertial_number(self) -> float:
@@ -271,11 +310,130 @@ class NonlocalRheology:
         return mu * self.secant_slope(mu) * np.sqrt(PARTICLE_DENSITY / p)
 
     def _scalar_slope(self, mu: float) -> float:
+        return self._scalar_slopes(mu)[0]
+
+    def _scalar_slopes(self, mu: float) -> tuple[float, float]:
         # steady solves ask for S(tan θ) at every iteration: one root find per friction
         cached = self._slopes.get(mu)
         if cached is None:
-            cached = self._slopes[mu] = float(self.secant_slope(mu))
+            cached = self._slopes[mu] = (float(self.secant_slope(mu)),
+                                         float(self.secant_slope_derivative(mu)))
         return cached
+
+    @property
+    def has_weakening(self) -> bool:
+        """True if the friction weakening (F6) is on (Δμ > 0)."""
+        return self._coefficients.weakening_friction > 0.0
+
+    def weakening(self, I) -> np.ndarray:
+        """Δμ w(I/I_w) = Δμ (I/I_w) e^{1 − I/I_w} of (F6), shape of ``I`` (I >= 0)."""
+        c = self._coefficients
+        x = np.asarray(I, dtype=float) / c.weakening_inertial_number
+        return c.weakening_friction * x * np.exp(1.0 - x)
+
+    def fluidity_source(self, mu, g, pressure):
+        """The reaction R(μ, g, p) of (F1) with (F6), and its derivatives in g and in μ.
+
+        Parameters
+        ----------
+        mu : float or ndarray
+            Friction |τ|/p >= 0 (one value for a whole steady layer, or one per point).
+        g : ndarray
+            Fluidity >= 0 (1/time).
+        pressure : ndarray
+            p > 0. ``mu``, ``g`` and ``pressure`` broadcast together.
+
+        Returns
+        -------
+        R, dR/dg, dR/dμ : ndarray
+            Broadcast shape. R = (μ − μ_s) g − c(μ, p) g² + Δμ w(I_g/I_w) g.
+        """
+        mu = as_friction(mu)
+        g = np.asarray(g, dtype=float)
+        p = self._positive_pressure(pressure)
+        root = np.sqrt(PARTICLE_DENSITY / p)
+        if mu.ndim == 0:
+            slope, slope_derivative = self._scalar_slopes(float(mu))
+        else:
+            slope, slope_derivative = self.secant_slope(mu), self.secant_slope_derivative(mu)
+        c = mu * slope * root
+        excess = mu - self._mu_s
+        source = excess * g - c * g * g
+        d_g = excess - 2.0 * c * g
+        d_mu = g - (slope + mu * slope_derivative) * root * g * g
+        if self.has_weakening:
+            coefficients = self._coefficients
+            per_mu = g * root / coefficients.weakening_inertial_number  # I_g/(I_w μ)
+            x = mu * per_mu
+            decay = coefficients.weakening_friction * np.exp(1.0 - x)
+            source = source + decay * x * g
+            d_g = d_g + decay * x * (2.0 - x)
+            d_mu = d_mu + decay * (1.0 - x) * per_mu * g
+        return source, d_g, d_mu
+
+    def _weakening_maximum(self, mu: float) -> tuple[float, float]:
+        """(I, F) at the maximum over I >= 0 of F(I) = μ − μ_s − S(μ) I + Δμ w(I/I_w).
+
+        F is concave for I < 2 I_w and decreasing beyond I_w; its derivative
+        −S + (Δμ/I_w)(1 − x) e^{1−x} vanishes at x = 1 − W₀(S I_w/Δμ) (W₀ Lambert's).
+        """
+        c = self._coefficients
+        slope = self._scalar_slope(mu)
+        kappa = slope * c.weakening_inertial_number / c.weakening_friction
+        if kappa >= math.e:
+            return 0.0, mu - self._mu_s
+        x = 1.0 - float(lambertw(kappa).real)
+        I = x * c.weakening_inertial_number
+        return I, mu - self._mu_s - slope * I + c.weakening_friction * x * math.exp(1.0 - x)
+
+    def _minimum_flowing_friction(self) -> float:
+        if not self.has_weakening:
+            return self._mu_s
+        # below μ_s, S is the constant μ_loc'(0): the maximum of F is μ − μ_s + const
+        _, at_yield = self._weakening_maximum(self._mu_s)
+        return self._mu_s - max(at_yield, 0.0)
+
+    def homogeneous_inertial_number(self, mu: float) -> float:
+        """I*(μ): the inertial number of the homogeneous steady flow at friction μ (scalar).
+
+        The largest root of μ − μ_s − S(μ) I + Δμ w(I/I_w) = 0 (F3, F6): the local model's
+        I_loc(μ) without weakening, larger with it. 0 at or below μ_min (``friction_bounds[0]``).
+
+        Raises
+        ------
+        NoSteadyFlowError
+            At or above μ_max (no homogeneous steady flow).
+        """
+        mu = float(as_friction(mu))
+        if not self.has_weakening:
+            return float(self._local.inertial_number(mu)) if mu > self._mu_s else 0.0
+        if mu <= self._mu_min:
+            return 0.0
+        local = float(self._local.inertial_number(mu)) if mu > self._mu_s else 0.0  # raises at μ_max
+        c = self._coefficients
+        slope = self._scalar_slope(mu)
+
+        def excess(I):
+            x = I / c.weakening_inertial_number
+            return mu - self._mu_s - slope * I + c.weakening_friction * x * math.exp(1.0 - x)
+
+        # beyond max(I_loc, I_w) F decreases; its value at the upper end is <= 0
+        upper = (mu - self._mu_s + c.weakening_friction) / slope
+        low = max(local, c.weakening_inertial_number)
+        if excess(low) <= 0.0:  # the largest root lies on the concave part below I_w
+            low, top = self._weakening_maximum(mu)
+            if top <= 0.0:
+                return 0.0
+        return float(brentq(excess, low, max(upper, low), xtol=1e-15, rtol=4 * np.finfo(float).eps))
+
+    def homogeneous_fluidity(self, mu: float, pressure) -> np.ndarray:
+        """g*(μ, p) = I*(μ) √(p/ρ_p)/(d μ), the homogeneous flowing state (F6), shape of
+        ``pressure``; g_loc (F3) without weakening. A supersolution of the steady (F1)."""
+        p = self._positive_pressure(pressure)
+        mu = float(as_friction(mu))
+        if mu <= 0.0:
+            return np.zeros(p.shape)
+        return self.homogeneous_inertial_number(mu) * np.sqrt(p / PARTICLE_DENSITY) / mu
 
     def local_fluidity(self, mu, pressure) -> np.ndarray:
         """g_loc(μ, p) = I_loc(μ) √(p/ρ_p)/(d μ) (F3); 0 at and below μ_s; broadcast shape.
@@ -301,28 +459,53 @@ class NonlocalRheology:
         with np.errstate(divide="ignore"):
             return self._coefficients.nonlocal_amplitude / np.sqrt(np.abs(mu - self._mu_s))
 
-    def stopping_height(self, theta_deg: float) -> float:
-        """h_stop(θ) of (F5) in d: the thinnest layer at θ whose g = 0 state is unstable.
+    def starting_height(self, theta_deg: float) -> float:
+        """h_start(θ) of (F5) in d: the thinnest layer at θ whose rest state g = 0 is unstable.
 
+        Without weakening this is also the stopping height (:meth:`stopping_height`); with it
+        (F6) a flowing layer keeps flowing down to a smaller h_stop (``solver.stopping_height``).
         inf at or below the yield angle atan(μ_s).
         """
-        check_finite("NonlocalRheology.stopping_height", "theta_deg", theta_deg)
+        check_finite("NonlocalRheology.starting_height", "theta_deg", theta_deg)
         if not 0.0 < theta_deg < 90.0:
-            raise ValueError(f"NonlocalRheology.stopping_height: theta_deg must lie in (0, 90), got {theta_deg!r}")
+            raise ValueError(f"NonlocalRheology.starting_height: theta_deg must lie in (0, 90), got {theta_deg!r}")
         excess = math.tan(math.radians(theta_deg)) - self._mu_s
         if excess <= 0.0:
             return math.inf
         k = math.sqrt(excess) / self._coefficients.nonlocal_amplitude
         return (0.5 * math.pi - math.atan(self._coefficients.base_fluidity_length * k)) / k
 
-    def stopping_angle_deg(self, height: float) -> float:
-        """θ_stop(h) in degrees, the inverse of :meth:`stopping_height` (θ above atan(μ_s))."""
-        check_positive("NonlocalRheology.stopping_angle_deg", "height", height)
+    def starting_angle_deg(self, height: float) -> float:
+        """θ_start(h) in degrees, the inverse of :meth:`starting_height` (θ above atan(μ_s))."""
+        check_positive("NonlocalRheology.starting_angle_deg", "height", height)
         A, ell = self._coefficients.nonlocal_amplitude, self._coefficients.base_fluidity_length
         # k h + atan(ℓ k) = π/2 is increasing in k: one root in (0, π/(2h)]
         k = brentq(lambda k: k * height + math.atan(ell * k) - 0.5 * math.pi, 0.0, 0.5 * math.pi / height,
                    xtol=1e-15, rtol=4 * np.finfo(float).eps)
         return math.degrees(math.atan(self._mu_s + (A * k) ** 2))
+
+    def stopping_height(self, theta_deg: float) -> float:
+        """h_stop(θ) of (F5) in d, for a model without weakening (= :meth:`starting_height`).
+
+        Raises
+        ------
+        ValueError
+            With weakening (F6), whose h_stop is a fold of the steady flows that needs the
+            solver: use ``solver.stopping_height(model, theta_deg)``.
+        """
+        self._check_closed_form("stopping_height")
+        return self.starting_height(theta_deg)
+
+    def stopping_angle_deg(self, height: float) -> float:
+        """θ_stop(h) in degrees, the inverse of :meth:`stopping_height` (no weakening)."""
+        self._check_closed_form("stopping_angle_deg")
+        return self.starting_angle_deg(height)
+
+    def _check_closed_form(self, method: str) -> None:
+        if self.has_weakening:
+            raise ValueError(f"NonlocalRheology.{method}: with friction weakening "
+                             f"(weakening_friction = {self._coefficients.weakening_friction:g}) h_stop is "
+                             "a fold of the steady flows; use solver.stopping_height(model, theta_deg)")
 
     # -- serialisation -----------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

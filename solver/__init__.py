@@ -16,6 +16,7 @@ True
 
 from rheology import __version__
 
+from .arrest import FlowingBranch, stopping_height
 from .constitutive import inertial_number, regularised_shear_stress
 from .density import PARTICLE_DENSITY, ConstantVolumeFraction, LinearVolumeFraction
 from .discretisation import ChuteDiscretisation, mesh_nodes
@@ -31,6 +32,7 @@ __all__ = [
     "ChuteProblem",
     "ConstantVolumeFraction",
     "FlowProfile",
+    "FlowingBranch",
     "LinearVolumeFraction",
     "TransientResult",
     "check_steady_flow_exists",
@@ -39,4 +41,5 @@ __all__ = [
     "regularised_shear_stress",
     "solve_steady",
     "solve_transient",
+    "stopping_height",
 ]

@@ -200,6 +200,9 @@ def _register_compare(subparsers) -> None:
     parser.add_argument("--stopping", default=None, metavar="FILE",
                         help="DEM stopping heights (the JSON of chute dem --reference, "
                              "stopping_heights.json; default: the shipped one without files)")
+    parser.add_argument("--weakening", action="store_true",
+                        help="fit the calibrated non-local model's friction weakening too "
+                             "(its h_stop is then a fold below h_start)")
     parser.set_defaults(handler=run_compare)
 
 
@@ -260,12 +263,14 @@ def run_compare(args: argparse.Namespace) -> int:
 
     comparison = compare(files, width=args.width, coefficients=args.coefficients,
                          n_elements=args.elements, stopping=stopping, stored_fits=stored,
-                         before_nonlocal_fit=before_nonlocal_fit)
+                         before_nonlocal_fit=before_nonlocal_fit, weakening=args.weakening)
     if comparison.calibration is not None:
         print(comparison.calibration.format_table())
         print()
     print(comparison.format_table())
     options = [] if args.coefficients == "auto" else ["--coefficients", args.coefficients]
+    if args.weakening:
+        options.append("--weakening")
     if args.width != 1.0:
         options += ["--width", f"{args.width:g}"]
     written = write_report(comparison, args.output,
@@ -319,6 +324,9 @@ def _register_calibrate(subparsers) -> None:
     parser.add_argument("--fixed-friction", action="store_true",
                         help="with --nonlocal-around calibrated: fit A and l_b only, around the friction "
                              "law calibrated on the bulk")
+    parser.add_argument("--weakening", action="store_true",
+                        help="also fit the friction weakening (delta mu, I_w) of the non-local model, "
+                             "which makes its h_stop a fold below h_start")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.set_defaults(handler=run_calibrate)
 
@@ -353,9 +361,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print("\nfitting the non-local fluidity (one steady solve per run and trial)...", flush=True)
         weight = STOPPING_WEIGHT if args.stopping_weight is None else args.stopping_weight
         fit = calibrate_nonlocal(observations, local, closure, stopping, stopping_weight=weight,
-                                 fit_friction=fit_friction)
+                                 fit_friction=fit_friction, fit_weakening=args.weakening)
         print(fit.format_table())
-        payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, weight, fit_friction),
+        payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, weight, fit_friction,
+                                              args.weakening),
                                **fit.to_dict()}
     os.makedirs(args.output, exist_ok=True)
     path = os.path.join(args.output, "calibration.json")

@@ -55,6 +55,7 @@ from rheology.calibration_plots import new_figure, save_figure, styled
 from rheology.errors import NoSteadyFlowError
 from rheology.profiles import Profiles
 
+from .arrest import stopping_height
 from .density import ConstantVolumeFraction, LinearVolumeFraction
 from .fluidity_calibration import (
     PAPER_STOPPING_LAW,
@@ -165,11 +166,15 @@ class ModelFits:
     fit_friction : bool
         Fit the local friction law with A and ℓ_b (default; ``calibrate_nonlocal``): the
         "non-local (calibrated)" model. False keeps the bulk calibration's friction law.
+    fit_weakening : bool
+        Also fit the friction weakening (F6 of ``rheology.fluidity``).
     """
 
-    def __init__(self, observations, closure, stopping=(), stored=None, before_fit=None, fit_friction=True):
+    def __init__(self, observations, closure, stopping=(), stored=None, before_fit=None, fit_friction=True,
+                 fit_weakening=False):
         self.before_fit = before_fit
         self.fit_friction = bool(fit_friction)
+        self.fit_weakening = bool(fit_weakening)
         self.observations = list(observations)
         self.closure = closure
         self.stopping = list(stopping)
@@ -181,7 +186,8 @@ class ModelFits:
         friction law) fitted to the runs and the stopping heights
         (:func:`solver.fluidity_calibration.calibrate_nonlocal`), or the stored fit of exactly
         this problem (``stored``: {fit_key: to_dict()})."""
-        key = fit_key(self.observations, local, self.closure, self.stopping, fit_friction=self.fit_friction)
+        key = fit_key(self.observations, local, self.closure, self.stopping, fit_friction=self.fit_friction,
+                      fit_weakening=self.fit_weakening)
         if key not in self.nonlocal_fits:
             if key in self.stored:
                 self.nonlocal_fits[key] = NonlocalCalibration.from_dict(self.stored[key], local)
@@ -189,7 +195,8 @@ class ModelFits:
                 if self.before_fit is not None:
                     self.before_fit()
                 self.nonlocal_fits[key] = calibrate_nonlocal(self.observations, local, self.closure,
-                                                             self.stopping, fit_friction=self.fit_friction)
+                                                             self.stopping, fit_friction=self.fit_friction,
+                                                             fit_weakening=self.fit_weakening)
         return self.nonlocal_fits[key].model
 
 
@@ -437,11 +444,14 @@ class Comparison:
             c, e = fit.coefficients, fit.errors
             friction = "".join(f", {name} = {getattr(fit.model.local.coefficients, name):.4g} ± {e[name]:.2g} "
                                f"(bulk: {fit.around[name]:.4g})" for name in fit.fitted_friction)
+            weakening = (f", weakening Δμ = {c.weakening_friction:.4g} ± {e.get('weakening_friction', 0.0):.2g} "
+                         f"at I_w = {c.weakening_inertial_number:.4g} ± {e.get('weakening_inertial_number', 0.0):.2g}"
+                         if fit.model.has_weakening else "")
             out += ["", f"Non-local fluidity around the calibrated {fit.model.local.name} model "
                     f"(velocity profiles of {len(fit.runs)} runs and {len(fit.stopping)} stopping "
                     f"heights; rms residual {fit.rms:.4f}): A = {c.nonlocal_amplitude:.4g} ± "
                     f"{e['nonlocal_amplitude']:.2g}, ℓ_b = {c.base_fluidity_length:.4g} ± "
-                    f"{e['base_fluidity_length']:.2g} d" + friction + "."]
+                    f"{e['base_fluidity_length']:.2g} d" + weakening + friction + "."]
             if fit.fitted_friction:
                 out += ["The friction law of its local branch is fitted with A and ℓ_b to the velocity "
                         "profiles (the bulk of such flows is not local); its other coefficients are "
@@ -451,9 +461,9 @@ class Comparison:
                 f"{v.label}" for v in self.variants if isinstance(v.rheology, NonlocalRheology)) + " |",
                 "|---|---|" + "---|" * sum(isinstance(v.rheology, NonlocalRheology) for v in self.variants)]
             for st in self.stopping:
-                cells = [f"{v.rheology.stopping_height(st.theta_deg):.2f} "
-                         f"({v.rheology.stopping_height(st.theta_deg) / st.height - 1:+.1%})"
-                         for v in self.variants if isinstance(v.rheology, NonlocalRheology)]
+                heights = [stopping_height(v.rheology, st.theta_deg) for v in self.variants
+                           if isinstance(v.rheology, NonlocalRheology)]
+                cells = [f"{h:.2f} ({h / st.height - 1:+.1%})" for h in heights]
                 out.append(f"| {st.theta_deg:g} | {st.height:.2f} ± {st.half_width:.2f} | "
                            + " | ".join(cells) + " |")
         return out
@@ -607,7 +617,7 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
             selection: BulkSelection | None = None, n_elements: int = 200,
             models: Sequence[ContinuumModel] = MODELS,
             stopping: Sequence[StoppingObservation] = (), stored_fits=None,
-            before_nonlocal_fit=None) -> Comparison:
+            before_nonlocal_fit=None, weakening: bool = False) -> Comparison:
     """Compare each DEM profile with the steady continuum predictions of ``models``.
 
     Parameters
@@ -636,6 +646,8 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
     before_nonlocal_fit : callable, optional
         Called without arguments just before a non-local fit starts (one steady solve per run
         and trial: minutes for many runs), e.g. to tell a user why the wait.
+    weakening : bool
+        Fit the calibrated non-local model's friction weakening too (F6 of ``rheology.fluidity``).
 
     Returns
     -------
@@ -660,7 +672,7 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
     if calibration is not None:
         closure = LinearVolumeFraction.from_fit(calibration.density)
         fits = ModelFits([FlowObservation.from_profiles(p, width, label) for p, label in loaded],
-                         closure, stopping, stored_fits, before_nonlocal_fit)
+                         closure, stopping, stored_fits, before_nonlocal_fit, fit_weakening=weakening)
     variants = []
     for source in source_names:
         for model in models:
@@ -872,7 +884,7 @@ def plot_flow_rule(comparison: Comparison, curves: dict | None = None):
 
 @styled
 def plot_stopping_heights(comparison: Comparison):
-    """h_stop(θ): the DEM brackets, each non-local variant's F5, Eq 2 fitted to the DEM and Eq 2
+    """h_stop(θ): the DEM brackets, each non-local variant's (``solver.stopping_height``), Eq 2 fitted to the DEM and Eq 2
     with the paper's values; a local model flows at any thickness above its arrest angle
     (dotted vertical lines). Returns a Figure.
     """
@@ -891,7 +903,9 @@ def plot_stopping_heights(comparison: Comparison):
     for variant in comparison.variants:
         rheology = variant.rheology
         if isinstance(rheology, NonlocalRheology):
-            ax.plot(grid, [rheology.stopping_height(t) for t in grid], label=variant.label,
+            # the fold of a weakening model costs a continuation per inclination
+            curve = grid if not rheology.has_weakening else grid[::8]
+            ax.plot(curve, [stopping_height(rheology, t) for t in curve], label=variant.label,
                     **variant.line_style())
         elif variant.source == "calibrated":
             arrest = math.degrees(math.atan(rheology.friction_bounds[0]))

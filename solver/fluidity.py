@@ -34,7 +34,7 @@ from .density import PARTICLE_DENSITY
 from .discretisation import GRAVITY, ChuteDiscretisation, normal_stress_fields, sampled_inertial_number
 from .problem import ChuteProblem
 
-__all__ = ["FluidityDiscretisation", "solve_steady_nonlocal", "MAX_DENSITY_INERTIAL_NUMBER"]
+__all__ = ["FluidityDiscretisation", "FluidityCollapse", "solve_steady_nonlocal", "MAX_DENSITY_INERTIAL_NUMBER"]
 
 #: The density closure ν(I) is evaluated at min(I, this, the local model's I_max): near the
 #: free surface I = μ g d √(ρ_p/p) grows without bound as p → 0, far beyond the dense range
@@ -47,6 +47,10 @@ FLUIDITY_TOLERANCE = 1e-13
 FLUIDITY_STEP_TOLERANCE = 1e-14
 MAX_FLUIDITY_ITERATIONS = 100
 DENSITY_TOLERANCE = 1e-12
+#: With a density closure, iterations go on past MAX_FLUIDITY_ITERATIONS, up to this many, while
+#: the residual stays within this fraction of its scale and only the density is still settling.
+MAX_DENSITY_ITERATIONS = 5000
+DENSITY_COUPLED_TOLERANCE = 1e-9
 
 
 class FluidityDiscretisation:
@@ -103,16 +107,12 @@ class FluidityDiscretisation:
         value = sparse_linalg.eigsh(K, k=1, M=M, sigma=0.0, which="LM", return_eigenvectors=False)
         return float(value[0])
 
-    def reaction(self, g_quadrature, excess, saturation):
-        """(μ − μ_s) g − c g² and its derivative in g, at the quadrature points."""
-        return (excess * g_quadrature - saturation * g_quadrature ** 2,
-                excess - 2.0 * saturation * g_quadrature)
-
-    def steady_residual(self, g, excess, saturation):
-        """Residual of the steady fluidity equation, the reaction's derivative in g and the
-        reaction, for μ − μ_s = ``excess`` and c = ``saturation`` at the quadrature points."""
+    def steady_residual(self, g, mu, pressure_quadrature):
+        """Residual of the steady fluidity equation at uniform friction ``mu``, the reaction's
+        derivative in g and the reaction (``NonlocalRheology.fluidity_source``, F1 and F6), the
+        last two at the quadrature points."""
         gq = np.asarray(self.discretisation.basis.interpolate(g))
-        r, dr = self.reaction(gq, excess, saturation)
+        r, dr, _ = self.model.fluidity_source(mu, gq, pressure_quadrature)
         residual = self.stiffness @ g - asm(forms.source, self.discretisation.basis, source=r)
         return residual, dr, r
 
@@ -139,15 +139,16 @@ class FluidityDiscretisation:
             g[self.discretisation.base_dof] = 0.0
         magnitude = abs(self.stiffness)
         excess = mu - self.model.yield_friction
-        saturation = self.model.saturation(mu, pressure_quadrature)
         extra = 0.0 if source_quadrature is None else asm(forms.source, basis, source=source_quadrature)
         change = 0.0
-        for iteration in range(MAX_FLUIDITY_ITERATIONS + 1):
-            residual, dr, r = self.steady_residual(g, excess, saturation)
+        # the density coupling converges linearly, slowly near the fold of a weakening model
+        limit = MAX_FLUIDITY_ITERATIONS if pressure_update is None else MAX_DENSITY_ITERATIONS
+        for iteration in range(limit + 1):
+            residual, dr, r = self.steady_residual(g, mu, pressure_quadrature)
             residual = residual - extra
             # the size of the terms that cancel in R: its round-off floor is ~ eps × this
             gq = np.abs(np.asarray(basis.interpolate(g)))
-            terms = np.abs(r) + 2.0 * abs(excess) * gq
+            terms = np.abs(r) + 2.0 * (abs(excess) + self.model.coefficients.weakening_friction) * gq
             if source_quadrature is not None:
                 terms = terms + np.abs(source_quadrature)
             scale = (np.linalg.norm((magnitude @ np.abs(g))[free])
@@ -156,8 +157,9 @@ class FluidityDiscretisation:
             settled = change < DENSITY_TOLERANCE
             if norm <= FLUIDITY_TOLERANCE * max(scale, 1e-300) and settled:
                 break
-            if iteration == MAX_FLUIDITY_ITERATIONS:
-                raise RuntimeError(f"the fluidity iteration did not converge in {MAX_FLUIDITY_ITERATIONS} "
+            if iteration == limit or (iteration >= MAX_FLUIDITY_ITERATIONS
+                                      and norm > DENSITY_COUPLED_TOLERANCE * max(scale, 1e-300)):
+                raise RuntimeError(f"the fluidity iteration did not converge in {iteration} "
                                    f"iterations (residual {norm:.3e}, density change {change:.3e}); "
                                    "try more elements")
             jacobian = self.stiffness - asm(forms.weighted_mass, basis, weight=dr)
@@ -169,15 +171,18 @@ class FluidityDiscretisation:
             g = np.maximum(g + step, 0.0)  # projected Newton: the fluidity is never negative
             if pressure_update is not None:
                 pressure_quadrature, change = pressure_update(g)
-                saturation = self.model.saturation(mu, pressure_quadrature)
             if (np.max(np.abs(step)) <= FLUIDITY_STEP_TOLERANCE * np.max(g)
                     and change < DENSITY_TOLERANCE):
                 iteration += 1
                 break
         if not np.max(g) > 0.0:
-            raise RuntimeError("the fluidity iteration converged to g = 0, the arrested state, "
-                               "from a flowing start")
+            raise FluidityCollapse("the fluidity iteration converged to g = 0, the arrested state, "
+                                   "from a flowing start")
         return g, iteration
+
+
+class FluidityCollapse(RuntimeError):
+    """The steady fluidity iteration from a flowing start ended at g = 0 (no flowing branch)."""
 
 
 def _density_inertial_number(model: NonlocalRheology, I):
@@ -211,18 +216,23 @@ def solve_steady_nonlocal(problem: ChuteProblem):
     fluidity = FluidityDiscretisation(discretisation)
     theta = problem.theta
     mu = math.tan(theta)
-    if flowing:
+    if flowing and not model.has_weakening:
         flowing = fluidity.principal_eigenvalue() < mu - model.yield_friction
     closure = problem.density
     shape = discretisation.z_quadrature.shape
     volume_fraction = closure(np.zeros(shape) if not flowing else
-                              np.full(shape, float(_density_inertial_number(model, model.inertial_number(mu)))))
-    if not flowing:
-        _, sigma_dofs, mass = discretisation.lithostatic(PARTICLE_DENSITY * volume_fraction, theta)
+                              np.full(shape, float(_density_inertial_number(model, model.homogeneous_inertial_number(mu)))))
+
+    def arrested():
+        nu = closure(np.zeros(shape))
+        _, sigma_dofs, mass = discretisation.lithostatic(PARTICLE_DENSITY * nu, theta)
         return nonlocal_profile(discretisation, np.full(discretisation.n_dofs, float(problem.slip_velocity)),
                                 np.zeros(discretisation.n_dofs), sigma_dofs, problem.theta_deg,
                                 status="arrested", basal_shear_stress=mass * math.sin(theta),
                                 volume_fraction_dofs=None)
+
+    if not flowing:
+        return arrested()
     def pressure_of(nu):
         sigma_q, _, _ = discretisation.lithostatic(PARTICLE_DENSITY * nu, theta)
         return np.asarray(model.pressure(sigma_q), dtype=float)
@@ -240,8 +250,30 @@ def solve_steady_nonlocal(problem: ChuteProblem):
 
     _, sigma_dofs, _ = discretisation.lithostatic(PARTICLE_DENSITY * volume_fraction, theta)
     pressure_dofs = np.asarray(model.pressure(np.maximum(sigma_dofs, sigma_dofs.max() * 1e-12)))
-    g, _ = fluidity.steady(mu, state["pressure"], model.local_fluidity(mu, pressure_dofs),
-                           pressure_update=pressure_update if closure.depends_on_inertial_number else None)
+    start = model.homogeneous_fluidity(mu, pressure_dofs)
+    update = pressure_update if closure.depends_on_inertial_number else None
+    if model.has_weakening:
+        initial_state = dict(state)
+        try:
+            g, _ = fluidity.steady(mu, state["pressure"], start, pressure_update=update)
+        except RuntimeError:
+            # Newton from the homogeneous flow may pass the flowing branch near its fold (the
+            # reaction F6 is not concave): start from the branch followed through the fold
+            from .arrest import FlowingBranch
+
+            point = FlowingBranch.of_problem(problem).at_height(problem.height)
+            if point is None:
+                return arrested()
+            state.update(initial_state)
+            g = np.empty(discretisation.n_dofs)
+            g[discretisation.output_order] = point.fluidity  # the same mesh, scaled by h
+            if update is not None:  # the branch's layer has the density of I = 0
+                try:
+                    g, _ = fluidity.steady(mu, state["pressure"], g, pressure_update=update)
+                except FluidityCollapse:
+                    return arrested()
+    else:
+        g, _ = fluidity.steady(mu, state["pressure"], start, pressure_update=update)
     volume_fraction = state["volume_fraction"]
     sigma_q, sigma_dofs, mass = discretisation.lithostatic(PARTICLE_DENSITY * volume_fraction, theta)
     u = velocity_from_fluidity(fluidity, mu * g, _basal_velocity(problem, mass))

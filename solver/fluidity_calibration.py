@@ -39,6 +39,7 @@ from rheology.errors import NoSteadyFlowError
 from rheology.fluidity import NonlocalCoefficients, NonlocalRheology
 from rheology.profiles import Profiles
 
+from .arrest import stopping_height
 from .density import PARTICLE_DENSITY, ConstantVolumeFraction, LinearVolumeFraction
 from .holdup import solve_steady_for_mass
 from .problem import ChuteProblem
@@ -50,6 +51,11 @@ __all__ = ["FlowObservation", "StoppingObservation", "RunFit", "NonlocalCalibrat
 #: Fitted coefficients and their bounds.
 PARAMETERS = ("nonlocal_amplitude", "base_fluidity_length")
 BOUNDS = ((1e-3, 0.0), (10.0, 50.0))
+#: The friction weakening's coefficients (F6) in a fit with ``fit_weakening``, their bounds,
+#: and their start when the initial coefficients have none.
+WEAKENING_PARAMETERS = ("weakening_friction", "weakening_inertial_number")
+WEAKENING_BOUNDS = ((0.0, 1e-3), (0.5, 3.0))
+WEAKENING_START = (0.02, 0.1)
 #: Bounds of the friction law's (θ1 in degrees, θ2 − θ1 in degrees, I0) in a joint fit.
 FRICTION_BOUNDS = ((1.0, 0.5, 1e-3), (45.0, 44.0, 10.0))
 #: Elements (P2) of every solve inside the fit (the flow rate differs from that of 200 elements
@@ -212,6 +218,9 @@ class NonlocalCalibration:
                  f"  A   = {c.nonlocal_amplitude:.4f} ± {self.errors['nonlocal_amplitude']:.4f}",
                  f"  ℓ_b = {c.base_fluidity_length:.4f} ± {self.errors['base_fluidity_length']:.4f} d"]
         local = self.model.local.coefficients
+        if self.model.has_weakening:
+            lines += [f"  Δμ  = {c.weakening_friction:.4f} ± {self.errors.get('weakening_friction', 0.0):.4f}",
+                      f"  I_w = {c.weakening_inertial_number:.4f} ± {self.errors.get('weakening_inertial_number', 0.0):.4f}"]
         for name in self.fitted_friction:
             lines.append(f"  {name} = {getattr(local, name):.4f} ± {self.errors[name]:.4f} "
                          f"(from {self.around[name]:.4f})")
@@ -265,6 +274,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
                        initial: NonlocalCoefficients | None = None,
                        fixed_base_fluidity_length: float | None = None,
                        fit_friction: bool = False,
+                       fit_weakening: bool = False,
                        stopping_weight: float = STOPPING_WEIGHT,
                        n_elements: int = CALIBRATION_ELEMENTS) -> NonlocalCalibration:
     """Fit A (and ℓ_b unless fixed; and the local friction law if ``fit_friction``) to the runs
@@ -287,6 +297,10 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
         Also fit the three coefficients of the local friction law (``local.friction_coefficients``:
         θ1, θ2, I0 of Eq 41, or θ1*, θ2*, I0* of Eq 40d), starting from ``local``'s; the local
         model's other coefficients (normal stresses) stay as given.
+    fit_weakening : bool
+        Also fit the friction weakening Δμ, I_w (F6 of ``rheology.fluidity``), starting from
+        ``initial``'s, or from :data:`WEAKENING_START` if it has none; the stopping heights
+        are then the folds of ``solver.stopping_height``.
     stopping_weight : float
         Weight of each stopping-height residual against one run's profile residual (>= 0;
         0: the stopping heights are only compared, not fitted).
@@ -312,8 +326,15 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
         probe = probe.with_coefficients(base_fluidity_length=float(fixed_base_fluidity_length))
         start = probe.coefficients
     names = PARAMETERS if fit_ell else PARAMETERS[:1]
-    x0 = [getattr(start, n) for n in names]
     lower, upper = list(BOUNDS[0][:len(names)]), list(BOUNDS[1][:len(names)])
+    if fit_weakening:
+        if start.weakening_friction == 0.0:
+            start = dataclasses.replace(start, **dict(zip(WEAKENING_PARAMETERS, WEAKENING_START)))
+            probe = probe.with_coefficients(**start.to_dict())
+        names = names + WEAKENING_PARAMETERS
+        lower += list(WEAKENING_BOUNDS[0])
+        upper += list(WEAKENING_BOUNDS[1])
+    x0 = [getattr(start, n) for n in names]
     if friction:
         # fitted as (θ1, θ2 − θ1, I0): the bounds then keep θ1 < θ2
         t1, t2, i0 = (getattr(local.coefficients, n) for n in friction)
@@ -357,7 +378,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             norm = float(np.sqrt(np.mean(obs.u ** 2)))
             out.append((u_model - obs.u) / (norm * math.sqrt(obs.z.size)))
         for s in stopping:
-            relative = 1.0 if model is None else model.stopping_height(s.theta_deg) / s.height - 1.0
+            relative = 1.0 if model is None else stopping_height(model, s.theta_deg) / s.height - 1.0
             out.append(np.array([stopping_weight * relative]))
         return np.concatenate(out)
 
@@ -380,7 +401,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     if not fit_ell:
         error_map["base_fluidity_length"] = 0.0
     runs = tuple(predict_observation(model, obs, closure)[1] for obs in observations)
-    stopping_table = tuple((s.theta_deg, s.height, s.half_width, model.stopping_height(s.theta_deg))
+    stopping_table = tuple((s.theta_deg, s.height, s.half_width, stopping_height(model, s.theta_deg))
                            for s in stopping)
     return NonlocalCalibration(model, error_map, runs, stopping_table,
                                float(np.sqrt(np.mean(result.fun ** 2))), local.coefficients.to_dict(), friction)
@@ -458,7 +479,8 @@ def _key_digits(value):
 
 
 def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: Sequence[StoppingObservation],
-            stopping_weight: float = STOPPING_WEIGHT, fit_friction: bool = False) -> str:
+            stopping_weight: float = STOPPING_WEIGHT, fit_friction: bool = False,
+            fit_weakening: bool = False) -> str:
     """A digest of everything :func:`calibrate_nonlocal` depends on (the runs' data, the local
     model, the closure, the stopping heights, what is fitted), to recognise a stored fit of the
     same problem."""
@@ -475,6 +497,7 @@ def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: S
     digest.update(json.dumps({"local": local.name, "coefficients": _key_digits(local.coefficients.to_dict()),
                               "closure": [type(closure).__name__, _key_digits(asdict(closure))],
                               "stopping": [[s.theta_deg, s.height, s.half_width] for s in stopping],
-                              "stopping_weight": float(stopping_weight), "fit_friction": bool(fit_friction)},
+                              "stopping_weight": float(stopping_weight), "fit_friction": bool(fit_friction),
+                              **({"fit_weakening": True} if fit_weakening else {})},
                              sort_keys=True).encode())
     return digest.hexdigest()

@@ -53,7 +53,7 @@ def _initial_state(discretisation: ChuteDiscretisation, model, initial, initial_
     if initial_fluidity is None:
         mu = math.tan(theta)
         p = np.asarray(model.pressure(np.maximum(sigma_dofs, sigma_dofs.max() * 1e-12)), dtype=float)
-        g = SEED_FRACTION * (model.local_fluidity(mu, p) if mu > model.yield_friction
+        g = SEED_FRACTION * (model.homogeneous_fluidity(mu, p) if mu > model.friction_bounds[0]
                              else np.zeros_like(p))
     elif callable(initial_fluidity):
         g = np.asarray(initial_fluidity(z), dtype=float)
@@ -113,10 +113,7 @@ class _CoupledStep:
                - self.load)
         if self.slip is not None:
             r_u = r_u + self.slip @ u
-        magnitude = np.abs(mu)
-        excess = magnitude - self.model.yield_friction
-        c = self.model.saturation(magnitude, p)
-        reaction = excess * gq - c * gq * gq
+        reaction, _, _ = self.model.fluidity_source(np.abs(mu), gq, p)
         r_g = (self.fluidity_inertia @ (g - self.g_old) + self.f.stiffness @ g
                - asm(forms.source, self.basis, source=reaction))
         return r_u, r_g
@@ -124,16 +121,8 @@ class _CoupledStep:
     def jacobian(self, u, g):
         gamma, gq, denominator, mu = self._fields(u, g)
         p = self.pressure
-        sign = np.sign(mu)
-        magnitude = np.abs(mu)
-        excess = magnitude - self.model.yield_friction
-        S = self.model.secant_slope(magnitude)
-        dS = self.model.secant_slope_derivative(magnitude)
-        root = np.sqrt(PARTICLE_DENSITY / p)
-        c = magnitude * S * root
-        dc_dmu = (S + magnitude * dS) * root
-        dr_dmu = (gq - dc_dmu * gq * gq) * sign  # d reaction / d μ (signed μ)
-        dr_dg = excess - 2.0 * c * gq
+        _, dr_dg, dr_dmu = self.model.fluidity_source(np.abs(mu), gq, p)
+        dr_dmu = dr_dmu * np.sign(mu)  # d reaction / d μ (signed μ)
         basis = self.basis
         uu = self.inertia + asm(forms.weighted_laplace, basis, weight=p / denominator)
         if self.slip is not None:
@@ -257,7 +246,7 @@ def solve_transient_nonlocal(problem: ChuteProblem, t_end: float, dt: float, ini
                 loaded_theta = theta_deg
             step_equations.set_level(sigma_q, load, density, step_dt, u, g)
             scale_u = max(float(np.linalg.norm(load)), 1e-300)
-            g_reference = model.local_fluidity(
+            g_reference = model.homogeneous_fluidity(
                 math.tan(theta), np.asarray(model.pressure(np.maximum(sigma_q, 1e-300)), dtype=float))
             scale_g = max(float(np.linalg.norm(asm(forms.source, discretisation.basis,
                                                     source=(math.tan(theta) + 1.0) * (g_reference + discretisation.epsilon)))),

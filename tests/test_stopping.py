@@ -62,10 +62,19 @@ def test_bracket_between_the_thickest_arrested_and_thinnest_flowing_layer():
     assert h.height == pytest.approx(0.5 * (h_of(250) + h_of(300))) and not h.overlap
     assert h.mass_per_area == pytest.approx(RHO_P * 0.6 * h.height)
     assert StoppingHeight.from_dict(h.to_dict()) == h
-    # a thicker layer that stopped above a thinner one that flows: the overlap is the bracket
+    # mixed outcomes at 250 and 300: the bracket spans them, from the thickest N where every
+    # seed stopped to the thinnest from which on every seed flowed
     mixed = outcomes + [_outcome(300, False, seed=1), _outcome(250, True, seed=1)]
     h2 = bracket_stopping_height(mixed)
-    assert h2.overlap and (h2.height_low, h2.height_high) == pytest.approx((h_of(250), h_of(300)))
+    assert h2.overlap and (h2.height_low, h2.height_high) == pytest.approx((h_of(200), h_of(350)))
+    # one N with both outcomes, the thinnest tried: from it to the next N (never half-width 0)
+    single = [_outcome(640, False), _outcome(640, True, seed=1), _outcome(720, True), _outcome(720, True, seed=1)]
+    h3 = bracket_stopping_height(single)
+    assert h3.overlap and (h3.height_low, h3.height_high) == pytest.approx((h_of(640), h_of(720)))
+    # a thicker N with a stopped seed above all-flowing ones: the flowing zone starts above it
+    late = outcomes + [_outcome(400, False, seed=1), _outcome(450, True)]
+    h4 = bracket_stopping_height(late)
+    assert h4.overlap and (h4.height_low, h4.height_high) == pytest.approx((h_of(250), h_of(450)))
 
 
 def test_bracket_needs_both_outcomes_and_one_inclination():

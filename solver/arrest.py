@@ -275,10 +275,22 @@ class FlowingBranch:
         a, h, g = thick[0], thick[2], thick[1]
         points = [BranchPoint(float(a), float(h), self.zeta, g[self._order])]
         smallest = SMALLEST_AMPLITUDE_FRACTION * a
-        while points[-1].amplitude > smallest:
-            points.append(self.step(points[-1], points[-1].amplitude * AMPLITUDE_FACTOR))
-            if len(points) >= 3 and points[-1].height > points[-2].height:
-                break
+        # walk along the branch towards thinner layers: to smaller amplitudes, unless the layer
+        # thickens that way (below μ_s, where h(a) also grows as a -> 0)
+        factor = AMPLITUDE_FACTOR
+        first = self.step(points[0], a * factor)
+        if first.height > points[0].height:
+            factor = 1.0 / AMPLITUDE_FACTOR
+            first = self.step(points[0], a * factor)
+            if first.height > points[0].height:  # the start brackets the minimum
+                points = [first, points[0], self.step(points[0], a * AMPLITUDE_FACTOR)]
+        if len(points) == 1:
+            points.append(first)
+            while smallest < points[-1].amplitude and points[-1].height < MAX_STOPPING_HEIGHT:
+                points.append(self.step(points[-1], points[-1].amplitude * factor))
+                if points[-1].height > points[-2].height:
+                    break
+        points.sort(key=lambda p: -p.amplitude)
         best = min(range(len(points)), key=lambda k: points[k].height)
         if best == len(points) - 1:
             return points[best]

@@ -882,6 +882,14 @@ def plot_flow_rule(comparison: Comparison, curves: dict | None = None):
     return fig
 
 
+def _curve_stopping_height(rheology, theta_deg: float) -> float:
+    """h_stop for a curve: NaN (a gap) where the fold of a weakening model is not found."""
+    try:
+        return stopping_height(rheology, theta_deg)
+    except RuntimeError:
+        return math.nan
+
+
 @styled
 def plot_stopping_heights(comparison: Comparison):
     """h_stop(θ): the DEM brackets, each non-local variant's (``solver.stopping_height``), Eq 2 fitted to the DEM and Eq 2
@@ -905,7 +913,7 @@ def plot_stopping_heights(comparison: Comparison):
         if isinstance(rheology, NonlocalRheology):
             # the fold of a weakening model costs a continuation per inclination
             curve = grid if not rheology.has_weakening else grid[::8]
-            ax.plot(curve, [stopping_height(rheology, t) for t in curve], label=variant.label,
+            ax.plot(curve, [_curve_stopping_height(rheology, t) for t in curve], label=variant.label,
                     **variant.line_style())
         elif variant.source == "calibrated":
             arrest = math.degrees(math.atan(rheology.friction_bounds[0]))

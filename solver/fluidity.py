@@ -12,7 +12,10 @@ decided first, from the principal eigenvalue λ₁ of the discrete A² d² (−�
 boundary conditions: the trivial solution g = 0 is the only non-negative one when
 λ₁ ≥ tan θ − μ_s (the layer is thinner than h_stop, F5), otherwise Newton from the local branch
 g_loc (a supersolution, so the iterates decrease monotonically to the positive solution) finds
-the flowing state. **Transient** flow couples the fluidity to the momentum balance,
+the flowing state. With friction weakening (F6) rest and flow coexist below h_start: Newton
+starts from the homogeneous flow g*, and where it fails or collapses to rest near the fold of
+the flowing branch, ``solver.arrest.FlowingBranch`` decides (arrested below the fold) and
+gives the start. **Transient** flow couples the fluidity to the momentum balance,
 ρ ∂u/∂t = ∂τ/∂z + ρ g sin θ with τ = p γ̇/(g + ε) (ε the problem's regularisation: a layer
 with no fluidity creeps at γ̇ = μ ε, like the local solver's), solved by backward Euler with a
 monolithic Newton iteration on (u, g).
@@ -120,7 +123,7 @@ class FluidityDiscretisation:
                pressure_update=None) -> tuple[np.ndarray, int]:
         """Positive steady fluidity at uniform friction ``mu`` by Newton from ``g0``.
 
-        ``g0`` should be a supersolution (the local branch g_loc is one). ``source_quadrature``
+        ``g0`` should be a supersolution (the homogeneous flow g*, ``homogeneous_fluidity``, is one). ``source_quadrature``
         adds ∫ s w to the right-hand side (s at the quadrature points; manufactured solutions).
         ``pressure_update(g) -> (pressure_quadrature, change)``, if given, is called after every
         Newton step (a density that depends on the flow): the iteration ends when the residual

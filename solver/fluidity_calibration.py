@@ -63,6 +63,9 @@ FRICTION_BOUNDS = ((1.0, 0.5, 1e-3), (45.0, 44.0, 10.0))
 CALIBRATION_ELEMENTS = 60
 #: Default weight of a stopping-height residual (one run's profile residual has weight 1).
 STOPPING_WEIGHT = 1.0
+#: Relative stopping-height residual of a trial model without a finite h_stop (or whose h_stop
+#: is more than this much too large): a finite penalty keeps the least-squares cost finite.
+MISSED_STOPPING_HEIGHT = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -373,12 +376,25 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             except NoSteadyFlowError:
                 out.append(missed)
                 continue
+            except RuntimeError:
+                if not fit_weakening:
+                    raise
+                # a trial weakening whose flowing branch the continuation loses: missed too (the
+                # fitted model's own solves, below, still raise)
+                out.append(missed)
+                continue
             heights[k] = profile.height
             u_model = np.interp(obs.z, profile.z, profile.u, right=profile.u[-1])
             norm = float(np.sqrt(np.mean(obs.u ** 2)))
             out.append((u_model - obs.u) / (norm * math.sqrt(obs.z.size)))
         for s in stopping:
-            relative = 1.0 if model is None else stopping_height(model, s.theta_deg) / s.height - 1.0
+            try:
+                relative = 1.0 if model is None else min(stopping_height(model, s.theta_deg) / s.height - 1.0,
+                                                         MISSED_STOPPING_HEIGHT)
+            except RuntimeError:
+                if not fit_weakening:
+                    raise
+                relative = MISSED_STOPPING_HEIGHT
             out.append(np.array([stopping_weight * relative]))
         return np.concatenate(out)
 

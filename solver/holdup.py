@@ -52,7 +52,8 @@ def solve_steady_for_mass(problem: ChuteProblem, mass: float, solve=solve_steady
     rheology = problem.rheology
     mu = math.tan(problem.theta)
     mu_arrest, mu_max = rheology.friction_bounds
-    I_theta = float(rheology.inertial_number(mu)) if mu_arrest < mu < mu_max else 0.0
+    homogeneous = getattr(rheology, "homogeneous_inertial_number", rheology.inertial_number)  # F6
+    I_theta = float(homogeneous(mu)) if mu_arrest < mu < mu_max else 0.0
     height = mass / (PARTICLE_DENSITY * float(problem.density(I_theta)))
     if height_guess is not None and math.isfinite(height_guess) and height_guess > 0:
         height = float(height_guess)

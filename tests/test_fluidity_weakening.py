@@ -201,3 +201,33 @@ def test_bad_stopping_height_arguments_are_refused():
         stopping_height(_model(), 24.0, n_elements=2)
     with pytest.raises(ValueError, match="mesh_grading must be >= 1"):
         stopping_height(_model(), 24.0, mesh_grading=0.5)
+
+
+def test_calibration_with_weakening_recovers_the_generating_coefficients():
+    from solver import LinearVolumeFraction
+    from solver.fluidity_calibration import FlowObservation, StoppingObservation, calibrate_nonlocal
+    from solver.holdup import solve_steady_for_mass
+
+    closure = LinearVolumeFraction(0.588, 0.15)
+    truth = NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0,
+                                 weakening_friction=0.06, weakening_inertial_number=0.12)
+    model = NonlocalRheology(MuIRheology(), truth)
+    runs = []
+    for theta, mass in ((24, 9.0), (26, 14.0)):
+        flow = solve_steady_for_mass(ChuteProblem(theta, 1.0, model, density=closure, n_elements=40), mass)
+        q = float(np.trapezoid(flow.density * flow.u, flow.z))
+        runs.append(FlowObservation(f"{theta}-{mass}", theta, mass, flow.z, flow.u, flow.height, q,
+                                    flow.surface_velocity))
+    stopping = [StoppingObservation(22.0, stopping_height(model, 22.0), 0.1)]
+    start = NonlocalCoefficients(nonlocal_amplitude=0.75, base_fluidity_length=1.0,
+                                 weakening_friction=0.05, weakening_inertial_number=0.10)
+    fit = calibrate_nonlocal(runs, MuIRheology(), closure, stopping, n_elements=40, initial=start,
+                             fixed_base_fluidity_length=1.0, fit_weakening=True)
+    # noise-free data of the same solver: the truth up to the solver's tolerance
+    c = fit.coefficients
+    assert c.nonlocal_amplitude == pytest.approx(0.8, rel=1e-3)
+    assert c.weakening_friction == pytest.approx(0.06, rel=1e-2)
+    assert c.weakening_inertial_number == pytest.approx(0.12, rel=1e-2)
+    assert set(fit.errors) >= {"nonlocal_amplitude", "weakening_friction", "weakening_inertial_number"}
+    assert all(abs(model_h / h - 1) < 1e-3 for _, h, _, model_h in fit.stopping)
+    assert "Δμ" in fit.format_table()

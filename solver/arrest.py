@@ -49,9 +49,11 @@ MAX_STOPPING_HEIGHT = 1e4
 BRANCH_TOLERANCE = 1e-10
 BRANCH_STEP_TOLERANCE = 1e-11
 MAX_BRANCH_ITERATIONS = 40
-#: The branch starts from a layer of this thickness (d), and searches the fold down to this
-#: fraction of its amplitude, in steps of a factor AMPLITUDE_FACTOR.
+#: The branch starts from a layer of this thickness (d), or of this many h_start if thinner,
+#: and searches the fold down to a fraction of its amplitude, in steps of a factor
+#: AMPLITUDE_FACTOR.
 THICK_LAYER = 50.0
+THICK_LAYER_FACTOR = 3.0
 SMALLEST_AMPLITUDE_FRACTION = 1e-9
 AMPLITUDE_FACTOR = 0.7
 #: Inertial number of the start when there is no homogeneous flow at the friction.
@@ -217,7 +219,8 @@ class FlowingBranch:
     def _thick(self):
         """(a, g, h) of a thick flowing layer, the branch's start; None if no layer up to
         ``MAX_STOPPING_HEIGHT`` is found flowing."""
-        height = THICK_LAYER
+        start = self.model.starting_height(self.theta_deg)
+        height = min(THICK_LAYER, THICK_LAYER_FACTOR * start) if math.isfinite(start) else THICK_LAYER
         while height <= MAX_STOPPING_HEIGHT:
             amplitude, g = self._start(height)
             solution = self._solve(amplitude, g, height)
@@ -303,7 +306,7 @@ class FlowingBranch:
             return point.height
 
         minimize_scalar(height_at, bounds=(math.log(points[best + 1].amplitude), math.log(points[max(best - 1, 0)].amplitude)),
-                        method="bounded", options={"xatol": 1e-6})
+                        method="bounded", options={"xatol": 1e-4})  # h near its minimum: δh/h ~ (δ ln a)²
         return min(found, key=lambda p: p.height)
 
     def at_height(self, height: float, fold: BranchPoint | None = None) -> BranchPoint | None:

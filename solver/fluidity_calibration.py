@@ -8,8 +8,9 @@ coefficients are then fitted by least squares (``scipy.optimize.least_squares``)
 - the velocity profile of every steady run: residuals (u_model(z_j) − u_DEM(z_j))/(u_rms √n) at
   the DEM grid points 0 ≤ z_j ≤ min(z_s, h), so that each run contributes its relative L2 error
   ‖u_model − u_DEM‖/‖u_DEM‖ squared, whatever its resolution;
-- the stopping heights: residuals h_stop,model(θ)/h_stop,DEM(θ) − 1, one per inclination (F5 of
-  ``rheology.fluidity`` against the DEM brackets of ``dem_reference.stopping``).
+- the stopping heights: residuals h_stop,model(θ)/h_stop,DEM(θ) − 1, one per inclination
+  (``solver.stopping_height``: F5 of ``rheology.fluidity``, or with the friction weakening F6
+  the fold of the flowing branch, against the DEM brackets of ``dem_reference.stopping``).
 
 With ``fit_friction`` the local friction law's three coefficients (θ1, θ2, I0 of Eq 41, or θ1*,
 θ2*, I0* of Eq 40d) are fitted as well, starting from the bulk calibration's. In flows a few

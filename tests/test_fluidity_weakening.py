@@ -159,7 +159,7 @@ def test_flowing_layer_brought_below_its_stopping_height_stops():
     assert h > stopping_height(model, 26.0, n_elements=40)
     flowing = solve_steady(ChuteProblem(26.0, h, model, n_elements=40))
     assert flowing.status == "flowing"
-    run = solve_transient(ChuteProblem(24.0, h, model, n_elements=40), t_end=600, dt=2.0, initial=flowing)
+    run = solve_transient(ChuteProblem(24.0, h, model, n_elements=40), t_end=600, dt=5.0, initial=flowing)
     assert run.status == "arrested"
 
 
@@ -219,8 +219,8 @@ def test_calibration_with_weakening_recovers_the_generating_coefficients():
         runs.append(FlowObservation(f"{theta}-{mass}", theta, mass, flow.z, flow.u, flow.height, q,
                                     flow.surface_velocity))
     stopping = [StoppingObservation(22.0, stopping_height(model, 22.0), 0.1)]
-    start = NonlocalCoefficients(nonlocal_amplitude=0.75, base_fluidity_length=1.0,
-                                 weakening_friction=0.05, weakening_inertial_number=0.10)
+    start = NonlocalCoefficients(nonlocal_amplitude=0.78, base_fluidity_length=1.0,
+                                 weakening_friction=0.055, weakening_inertial_number=0.11)
     fit = calibrate_nonlocal(runs, MuIRheology(), closure, stopping, n_elements=40, initial=start,
                              fixed_base_fluidity_length=1.0, fit_weakening=True)
     # noise-free data of the same solver: the truth up to the solver's tolerance

@@ -20,9 +20,10 @@ Bracket. Near h_stop the outcome is stochastic: a seed of one N may stop while a
 flowing, or a layer stop while a thinner one flows. The bracket spans every such N:
 h_low is the thickest N up to which all seeds of every thinner N arrested (the thinnest
 arrested layer if there is none), h_high the thinnest N from which on all seeds of every
-thicker N flowed (the thickest flowing layer if there is none), and h_stop = (h_low + h_high)/2 with half-width (h_high − h_low)/2. If no
-N had mixed outcomes and the arrested layers all lie below the flowing ones, that is the gap
-between the thickest arrested and the thinnest flowing layer; otherwise ``overlap = True``.
+thicker N flowed (the thickest flowing layer if there is none), and h_stop = (h_low + h_high)/2
+with half-width (h_high − h_low)/2. If no N had mixed outcomes and the arrested layers all lie
+below the flowing ones, that is the gap between the thickest arrested and the thinnest flowing
+layer; otherwise ``overlap = True``.
 A bracket needs at least one arrested and one flowing layer.
 """
 

@@ -199,6 +199,7 @@ class NonlocalRheology:
         self._mu_max = mu_max
         self._slope0 = slope
         self._slopes: dict[float, tuple[float, float]] = {}
+        self._homogeneous: dict[float, float] = {}
         self._mu_min = self._minimum_flowing_friction()
 
     # -- the Rheology protocol (homogeneous steady shear: the local model) -----------------
@@ -271,17 +272,7 @@ class NonlocalRheology:
 
         μ_loc'(0) at and below μ_s (and where I_loc is below 1e-7), 0 at and above μ_max.
         """
-        mu = as_friction(mu)
-        out = np.full(mu.shape, self._slope0)
-        flowing = (mu > self._mu_s) & (mu < self._mu_max)
-        if flowing.any():
-            I = np.asarray(self._local.inertial_number(mu[flowing]), dtype=float)
-            secant = np.where(I > _SMALL_INERTIAL_NUMBER,
-                              (mu[flowing] - self._mu_s) / np.maximum(I, _SMALL_INERTIAL_NUMBER),
-                              self._slope0)
-            out[flowing] = secant
-        out[mu >= self._mu_max] = 0.0
-        return out
+        return self._secant_slopes(as_friction(mu), derivative=False)[0]
 
     def secant_slope_derivative(self, mu) -> np.ndarray:
         """dS/dμ, shape of ``mu`` (0 outside μ_s < μ < μ_max; for Newton solvers).
@@ -289,17 +280,25 @@ class NonlocalRheology:
         With I = I_loc(μ) and μ_loc'(I) the local friction's derivative,
         dS/dμ = [1 − S(μ)/μ_loc'(I)]/I; where I < 1e-7 its value at I = 1e-7 is used.
         """
-        mu = as_friction(mu)
-        out = np.zeros(mu.shape)
+        return self._secant_slopes(as_friction(mu), derivative=True)[1]
+
+    def _secant_slopes(self, mu: np.ndarray, derivative: bool):
+        """(S, dS/dμ or None) from one inversion I_loc(μ) of the local friction law."""
+        slope = np.full(mu.shape, self._slope0)
+        slope_derivative = np.zeros(mu.shape) if derivative else None
         flowing = (mu > self._mu_s) & (mu < self._mu_max)
         if flowing.any():
-            I = np.maximum(np.asarray(self._local.inertial_number(mu[flowing]), dtype=float),
-                           _SMALL_INERTIAL_NUMBER)
-            m = np.asarray(self._local.friction(I), dtype=float)
-            S = (m - self._mu_s) / I
-            dmu = np.asarray(self._local.friction_derivative(I), dtype=float)
-            out[flowing] = (1.0 - S / dmu) / I
-        return out
+            I = np.asarray(self._local.inertial_number(mu[flowing]), dtype=float)
+            slope[flowing] = np.where(I > _SMALL_INERTIAL_NUMBER,
+                                      (mu[flowing] - self._mu_s) / np.maximum(I, _SMALL_INERTIAL_NUMBER),
+                                      self._slope0)
+            if derivative:
+                I = np.maximum(I, _SMALL_INERTIAL_NUMBER)
+                S = (np.asarray(self._local.friction(I), dtype=float) - self._mu_s) / I
+                dmu = np.asarray(self._local.friction_derivative(I), dtype=float)
+                slope_derivative[flowing] = (1.0 - S / dmu) / I
+        slope[mu >= self._mu_max] = 0.0
+        return slope, slope_derivative
 
     def saturation(self, mu, pressure) -> np.ndarray:
         """c(μ, p) = μ S(μ) d √(ρ_p/p) of (F1, F3), broadcast shape; p > 0."""
@@ -316,8 +315,8 @@ class NonlocalRheology:
         # steady solves ask for S(tan θ) at every iteration: one root find per friction
         cached = self._slopes.get(mu)
         if cached is None:
-            cached = self._slopes[mu] = (float(self.secant_slope(mu)),
-                                         float(self.secant_slope_derivative(mu)))
+            slope, slope_derivative = self._secant_slopes(as_friction(mu), derivative=True)
+            cached = self._slopes[mu] = (float(slope), float(slope_derivative))
         return cached
 
     @property
@@ -331,7 +330,7 @@ class NonlocalRheology:
         x = np.asarray(I, dtype=float) / c.weakening_inertial_number
         return c.weakening_friction * x * np.exp(1.0 - x)
 
-    def fluidity_source(self, mu, g, pressure):
+    def fluidity_source(self, mu, g, pressure, mu_derivative: bool = True):
         """The reaction R(μ, g, p) of (F1) with (F6), and its derivatives in g and in μ.
 
         Parameters
@@ -342,6 +341,9 @@ class NonlocalRheology:
             Fluidity >= 0 (1/time).
         pressure : ndarray
             p > 0. ``mu``, ``g`` and ``pressure`` broadcast together.
+        mu_derivative : bool
+            Compute dR/dμ (False: None in its place, and the local friction law is inverted
+            once less).
 
         Returns
         -------
@@ -355,12 +357,12 @@ class NonlocalRheology:
         if mu.ndim == 0:
             slope, slope_derivative = self._scalar_slopes(float(mu))
         else:
-            slope, slope_derivative = self.secant_slope(mu), self.secant_slope_derivative(mu)
+            slope, slope_derivative = self._secant_slopes(mu, derivative=mu_derivative)
         c = mu * slope * root
         excess = mu - self._mu_s
         source = excess * g - c * g * g
         d_g = excess - 2.0 * c * g
-        d_mu = g - (slope + mu * slope_derivative) * root * g * g
+        d_mu = g - (slope + mu * slope_derivative) * root * g * g if mu_derivative else None
         if self.has_weakening:
             coefficients = self._coefficients
             per_mu = g * root / coefficients.weakening_inertial_number  # I_g/(I_w μ)
@@ -368,7 +370,8 @@ class NonlocalRheology:
             decay = coefficients.weakening_friction * np.exp(1.0 - x)
             source = source + decay * x * g
             d_g = d_g + decay * x * (2.0 - x)
-            d_mu = d_mu + decay * (1.0 - x) * per_mu * g
+            if mu_derivative:
+                d_mu = d_mu + decay * (1.0 - x) * per_mu * g
         return source, d_g, d_mu
 
     def _weakening_maximum(self, mu: float) -> tuple[float, float]:
@@ -405,6 +408,14 @@ class NonlocalRheology:
             At or above μ_max (no homogeneous steady flow).
         """
         mu = float(as_friction(mu))
+        # every steady solve at a friction asks for it again (holdup, density, start): one
+        # root find per friction
+        cached = self._homogeneous.get(mu)
+        if cached is None:
+            cached = self._homogeneous[mu] = self._homogeneous_root(mu)
+        return cached
+
+    def _homogeneous_root(self, mu: float) -> float:
         if not self.has_weakening:
             return float(self._local.inertial_number(mu)) if mu > self._mu_s else 0.0
         if mu <= self._mu_min:

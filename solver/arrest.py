@@ -154,7 +154,7 @@ class FlowingBranch:
 
     def _residual(self, g, height, amplitude):
         gq = np.asarray(self.basis.interpolate(g))
-        r, dr, _ = self.model.fluidity_source(self.mu, gq, self._pressure(height))
+        r, dr, _ = self.model.fluidity_source(self.mu, gq, self._pressure(height), mu_derivative=False)
         field = self._laplace @ g / height + self._robin @ g - height * asm(forms.source, self.basis, source=r)
         constraint = self.mu * height * float(self._integral @ g) - amplitude
         return field, constraint, dr

@@ -115,7 +115,7 @@ class FluidityDiscretisation:
         derivative in g and the reaction (``NonlocalRheology.fluidity_source``, F1 and F6), the
         last two at the quadrature points."""
         gq = np.asarray(self.discretisation.basis.interpolate(g))
-        r, dr, _ = self.model.fluidity_source(mu, gq, pressure_quadrature)
+        r, dr, _ = self.model.fluidity_source(mu, gq, pressure_quadrature, mu_derivative=False)
         residual = self.stiffness @ g - asm(forms.source, self.discretisation.basis, source=r)
         return residual, dr, r
 

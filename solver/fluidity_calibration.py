@@ -357,6 +357,10 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
                                                           **dict(zip(names, (float(v) for v in x[:n_nonlocal])))))
 
     heights = [None] * len(observations)  # the last height of each run: a close start
+    # a trial friction law without a steady flow, or (with weakening) a trial whose flowing
+    # branch the continuation loses: the run or the stopping height counts as missed (the
+    # fitted model's own solves, below, still raise)
+    missed_errors = (NoSteadyFlowError, RuntimeError) if fit_weakening else (NoSteadyFlowError,)
 
     def residuals(x):
         try:
@@ -374,14 +378,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             problem = ChuteProblem(obs.theta_deg, 1.0, model, density=closure, n_elements=n_elements)
             try:
                 profile = solve_steady_for_mass(problem, obs.mass, height_guess=heights[k])
-            except NoSteadyFlowError:
-                out.append(missed)
-                continue
-            except RuntimeError:
-                if not fit_weakening:
-                    raise
-                # a trial weakening whose flowing branch the continuation loses: missed too (the
-                # fitted model's own solves, below, still raise)
+            except missed_errors:
                 out.append(missed)
                 continue
             heights[k] = profile.height
@@ -392,9 +389,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             try:
                 relative = 1.0 if model is None else min(stopping_height(model, s.theta_deg) / s.height - 1.0,
                                                          MISSED_STOPPING_HEIGHT)
-            except RuntimeError:
-                if not fit_weakening:
-                    raise
+            except missed_errors:
                 relative = MISSED_STOPPING_HEIGHT
             out.append(np.array([stopping_weight * relative]))
         return np.concatenate(out)

@@ -113,7 +113,7 @@ class _CoupledStep:
                - self.load)
         if self.slip is not None:
             r_u = r_u + self.slip @ u
-        reaction, _, _ = self.model.fluidity_source(np.abs(mu), gq, p)
+        reaction, _, _ = self.model.fluidity_source(np.abs(mu), gq, p, mu_derivative=False)
         r_g = (self.fluidity_inertia @ (g - self.g_old) + self.f.stiffness @ g
                - asm(forms.source, self.basis, source=reaction))
         return r_u, r_g

@@ -122,7 +122,9 @@ def write_checkpoint(path, checkpoint: Mapping[str, Any]) -> None:
     (JSON), ``status``/``message`` once finished; groups ``engine`` (the engine's
     ``get_state()``), ``setup`` (base positions, arrest check time), ``detector``
     (the sample history), ``run`` (step counters, averaging window, snapshot count,
-    accumulated wall time) and ``accumulators/<k>`` (each accumulator's ``get_state()``).
+    accumulated wall time, rejected averaging windows), ``accumulators/<k>`` (each
+    accumulator's ``get_state()``) and, in the averaging phase, ``window_start_accumulators/<k>``
+    (their states when the window began, to which a rejected window returns them).
     """
 
     def fill(handle):
@@ -137,6 +139,10 @@ def write_checkpoint(path, checkpoint: Mapping[str, Any]) -> None:
         accumulators = handle.create_group("accumulators")
         for k, state in enumerate(checkpoint["accumulators"]):
             _write_tree(accumulators.create_group(str(k)), state)
+        if checkpoint.get("window_start_accumulators") is not None:
+            window_start = handle.create_group("window_start_accumulators")
+            for k, state in enumerate(checkpoint["window_start_accumulators"]):
+                _write_tree(window_start.create_group(str(k)), state)
 
     _atomic_h5(Path(path), fill)
 
@@ -155,6 +161,9 @@ def read_checkpoint(path) -> dict[str, Any]:
             out[group] = _read_tree(handle[group])
         acc = handle["accumulators"]
         out["accumulators"] = [_read_tree(acc[str(k)]) for k in range(len(acc))]
+        if "window_start_accumulators" in handle:
+            start = handle["window_start_accumulators"]
+            out["window_start_accumulators"] = [_read_tree(start[str(k)]) for k in range(len(start))]
     return out
 
 

@@ -29,14 +29,22 @@ any sample after the free-fall time of the highest particle onto the base;
 **accelerating** when E exceeds ``kinetic_energy_ceiling`` or, at ``max_time``, D_E is a
 significant rise; otherwise at ``max_time`` the run is **unsteady**. At the end of the
 averaging window D_E and D_u are recomputed over the whole window: unless both are no
-drift the status is accelerating (significant rise of E) or unsteady, never steady.
-Accumulators are only fed in the averaging window, which only starts after a steady
-detection, so data of a run that never became steady are never labelled steady.
+drift the window is **rejected** — the accumulators return to their state at its start,
+the run goes back to the flow phase and the detector looks again at every sample; a
+window that ends at or after ``max_time`` is not retried, and its status is accelerating
+(significant rise of E) or unsteady, never steady. A small flow fluctuates slowly, so a
+window after a steady detection can drift while the flow is stationary: another trajectory
+of the same flow (another CPU, another seed) then gets profiles from a later window rather
+than none. The rejected windows and their drifts are kept (``ChuteResult.drifts
+["rejected_windows"]``) and named in the message. Accumulators are only fed in the
+averaging window, which only starts after a steady detection, so data of a run that never
+became steady are never labelled steady.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import math
 import signal
@@ -276,7 +284,8 @@ class _Run:
     exactly what its checkpoint holds."""
 
     def __init__(self, params, accumulators, system, detector, rng, base_positions, initial_flow_positions,
-                 phase="flow", steady_step=None, n_snapshots=0, wall_before=0.0, steps_before=0):
+                 phase="flow", steady_step=None, n_snapshots=0, wall_before=0.0, steps_before=0,
+                 window_start=None, rejected_windows=()):
         self.params, self.accumulators, self.system, self.detector, self.rng = (
             params, accumulators, system, detector, rng)
         self.base_positions, self.initial_flow_positions = base_positions, initial_flow_positions
@@ -285,6 +294,10 @@ class _Run:
         self.status: ChuteStatus | None = None
         self.message = ""
         self.drifts: dict[str, Any] = {}
+        # The accumulators' states when the current averaging window began (None in the flow
+        # phase, where the accumulators' states are those states).
+        self.window_start = window_start
+        self.rejected_windows: list[dict[str, Any]] = list(rejected_windows)
         self.views_ok = bool(accumulators) and all(getattr(a, "accepts_snapshot_views", False)
                                                    for a in accumulators)
         self.base_floor = float(base_positions[:, 2].min()) - params.contact.diameter
@@ -327,11 +340,16 @@ class _Run:
         detector = SteadyStateDetector(params)
         detector.set_state(stored["detector"])
         run_state = stored["run"]
+        window_start = stored.get("window_start_accumulators")
+        if stored["phase"] == "averaging" and window_start is None:
+            window_start = _NO_WINDOW_START  # a checkpoint of a version that kept no window start
+        rejected = np.asarray(run_state.get("rejected_windows", np.empty((0, 6))), dtype=np.float64)
         return cls(params, accumulators, system, detector, rng, base_positions, initial_flow_positions,
                    phase=stored["phase"],
                    steady_step=None if run_state["steady_step"] < 0 else int(run_state["steady_step"]),
                    n_snapshots=int(run_state["n_snapshots"]), wall_before=float(run_state["wall_time"]),
-                   steps_before=int(run_state["steps_done"]))
+                   steps_before=int(run_state["steps_done"]), window_start=window_start,
+                   rejected_windows=[_rejected_window_from_row(row) for row in rejected.reshape(-1, 6)])
 
     # -- the loop ---------------------------------------------------------------------------
     @property
@@ -394,10 +412,32 @@ class _Run:
             steady, _ = detector.is_steady()
             if steady:
                 self.phase, self.steady_step = "averaging", self.step
+                self.window_start = [copy.deepcopy(acc.get_state()) for acc in self.accumulators]
             elif self.step >= schedule.max_steps:
                 self.status, self.message, self.drifts = detector.classify_unfinished()
         elif self.step == self.end_step(schedule):
-            self.status, self.message, self.drifts = detector.classify_window(self.steady_step * schedule.dt, t)
+            status, message, drifts = detector.classify_window(self.steady_step * schedule.dt, t)
+            if (status is not ChuteStatus.STEADY and self.step < schedule.max_steps
+                    and self.window_start is not _NO_WINDOW_START):
+                self.reject_window(drifts)
+            else:
+                self.status, self.message, self.drifts = status, message, drifts
+        if self.status is not None and self.rejected_windows:
+            self.drifts = {**self.drifts, "rejected_windows": self.rejected_windows}
+            windows = ", ".join(f"[{w['window'][0]:.0f}, {w['window'][1]:.0f}] (E {w['kinetic_energy_drift']:.3g} "
+                                f"± {w['kinetic_energy_drift_error']:.2g}, u {w['mean_velocity_x_drift']:.3g} "
+                                f"± {w['mean_velocity_x_drift_error']:.2g})" for w in self.rejected_windows)
+            n = len(self.rejected_windows)
+            self.message += f"; {n} earlier averaging window{'s' if n > 1 else ''} rejected: {windows}"
+
+    def reject_window(self, drifts: dict[str, Any]) -> None:
+        """Discard the averaging window that ends now: its drifts are kept, the accumulators
+        return to their states at its start, and the detector looks again."""
+        self.rejected_windows.append({key: (list(value) if key == "window" else value)
+                                      for key, value in drifts.items() if key in _REJECTED_KEYS})
+        for acc, state in zip(self.accumulators, self.window_start):
+            acc.set_state(copy.deepcopy(state))
+        self.phase, self.steady_step, self.n_snapshots, self.window_start = "flow", None, 0, None
 
     # -- what is kept -------------------------------------------------------------------------
     @property
@@ -422,8 +462,12 @@ class _Run:
                 "n_snapshots": self.n_snapshots,
                 "wall_time": self.wall_time,
                 "steps_done": self.steps_done,
+                "rejected_windows": np.array([_rejected_window_row(w) for w in self.rejected_windows],
+                                             dtype=np.float64).reshape(-1, 6),
             },
             "accumulators": [acc.get_state() for acc in self.accumulators],
+            "window_start_accumulators": (self.window_start if isinstance(self.window_start, list)
+                                          and self.phase == "averaging" else None),
         }
 
     def result(self) -> ChuteResult:
@@ -450,6 +494,24 @@ class _Run:
             steps_per_second=self.steps_done / wall_time if wall_time > 0 else 0.0,
             params=self.params,
         )
+
+
+#: What a rejected window keeps of its drifts (``window`` is the pair of its end times).
+_REJECTED_KEYS = ("window", "kinetic_energy_drift", "kinetic_energy_drift_error",
+                  "mean_velocity_x_drift", "mean_velocity_x_drift_error")
+#: Marks an averaging window resumed without its start states: it cannot be retried.
+_NO_WINDOW_START = object()
+
+
+def _rejected_window_row(window: dict[str, Any]) -> list[float]:
+    """The checkpoint row of a rejected window: t_start, its four drifts, t_end."""
+    return [window["window"][0], *(window[key] for key in _REJECTED_KEYS[1:]), window["window"][1]]
+
+
+def _rejected_window_from_row(row: np.ndarray) -> dict[str, Any]:
+    """A rejected window from its checkpoint row (t_start, four drifts, t_end)."""
+    return {"window": [float(row[0]), float(row[5])],
+            **{key: float(value) for key, value in zip(_REJECTED_KEYS[1:], row[1:5])}}
 
 
 def _engine(params: ChuteParams, flow_positions, base_positions, **initial):
@@ -497,8 +559,7 @@ def _progress_bar(run: _Run, schedule: _Schedule, enabled: bool):
 def _show(bar, run: _Run, schedule: _Schedule) -> None:
     if bar is None:
         return
-    if run.phase == "averaging":
-        bar.total = run.end_step(schedule)
+    bar.total = run.end_step(schedule) if run.phase == "averaging" else schedule.max_steps
     wall = _time.perf_counter() - run._wall_start
     rate = (run.step - run._step_start) / wall if wall > 0 else 0.0
     energy = run.detector.series("kinetic_energy")[-1]

@@ -34,9 +34,11 @@ less than ~4° above θ_stop keep slowing down for hundreds of time units). The 
   with N ≥ 1000, 300 for the N = 2000 runs), waiting at most ``MAX_TIME`` = 2000;
 - the averaging window is ``AVERAGING_TIME`` = 200 time units with a snapshot every
   ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
-  which the noise of the profiles reflects; stationarity over the window is also recorded
-  from block averages of the mean velocity (first half vs second half, provenance attributes
-  ``stationarity_*``).
+  which the noise of the profiles reflects; a window whose drifts fail the detector's test
+  is rejected and the detector looks again (``dem_reference.chute``), so a slow fluctuation
+  of a thin flow delays its profiles instead of losing them; stationarity over the window is
+  also recorded from block averages of the mean velocity (first half vs second half,
+  provenance attributes ``stationarity_*``).
 
 Stopping heights: at each inclination of :data:`STOPPING_N_FLOWS`, layers of four sizes, each
 with every seed of :data:`STOPPING_SEEDS`, run with the detector off for
@@ -122,12 +124,13 @@ TALL_STEADY_WINDOW = 250.0
 DEEP_N_FLOW = 2000
 DEEP_THETAS_DEG = (21.0, 22.0, 23.0)
 DEEP_STEADY_WINDOW = 300.0
-#: Thickness series (h/h_stop from about 1.5 to 6 with the runs above) at 22°, 24° and 26°:
-#: inclination -> numbers of flowing particles (h ≈ N/57 d in the 10 × 5 box).
+#: Thickness series (h/h_stop from about 1.5 to 5 with the runs above) at 22°, 24° and 26°:
+#: inclination -> numbers of flowing particles (h ≈ N/57 d in the 10 × 5 box); a layer at 26°
+#: thicker than that keeps accelerating for longer than a run's time budget.
 THICKNESS_SERIES = {
     22.0: (1030, 1375),
     24.0: (430, 575, 860, 1720),
-    26.0: (345, 460, 1030, 1400),
+    26.0: (345, 460, 1030),
 }
 #: Detector window of the series runs from this N on (as for the tall runs).
 SERIES_TALL_N_FLOW = 1000

@@ -195,6 +195,72 @@ def test_resume_and_output_misuse_is_rejected(tmp_path):
         run_chute(params, initial=config, progress=False)
 
 
+def _first_window_drifts(monkeypatch):
+    """Make the first averaging window of every run fail its drift test (as a slow fluctuation
+    of a small stationary flow can), the later windows be judged as they are."""
+    from dem_reference.steady_state import SteadyStateDetector
+
+    judged = SteadyStateDetector.classify_window
+    calls = []
+
+    def classify_window(self, t_start, t_end):
+        calls.append((t_start, t_end))
+        status, message, drifts = judged(self, t_start, t_end)
+        if len(calls) == 1:
+            return ChuteStatus.UNSTEADY, "drift above tolerance and noise (forced)", drifts
+        return status, message, drifts
+
+    monkeypatch.setattr(SteadyStateDetector, "classify_window", classify_window)
+    return calls
+
+
+def test_a_drifting_averaging_window_is_rejected_and_the_next_one_averaged(monkeypatch, tmp_path):
+    calls = _first_window_drifts(monkeypatch)
+    acc = PositionSum()
+    result = run_chute(QUICK_STEADY, [acc], progress=False)
+    assert result.status == ChuteStatus.STEADY and result.is_steady
+    (rejected_start, rejected_end), second = calls[0], calls[1]
+    rejected = result.drifts["rejected_windows"]
+    assert [w["window"] for w in rejected] == [[pytest.approx(rejected_start), pytest.approx(rejected_end)]]
+    assert "1 earlier averaging window rejected" in result.message
+    # Only the second window is in the accumulators and in the result.
+    t0, t1 = result.averaging_window
+    assert t0 >= rejected_end and t0 == pytest.approx(second[0])
+    assert result.n_snapshots == len(acc.times) == round(3.0 / 0.05)
+    assert acc.times[0] > t0 and acc.times[-1] == pytest.approx(t1)
+
+    # A checkpoint in the rejected window, and one in the next, resume to the same run.
+    for stop_at in (20, 60 + 20):
+        snapshots = iter(range(1, 1000))
+
+        def ctrl_c(_, stop_at=stop_at, snapshots=snapshots):
+            if next(snapshots) == stop_at:  # counted over both windows
+                signal.raise_signal(signal.SIGINT)
+
+        calls.clear()
+        out = tmp_path / str(stop_at)
+        with pytest.raises(KeyboardInterrupt):
+            run_chute(QUICK_STEADY, [PositionSum(ctrl_c)], output=out, checkpoint_every=None, progress=False)
+        stored = read_checkpoint(out / CHECKPOINT_NAME)
+        assert stored["phase"] == "averaging" and "window_start_accumulators" in stored
+        if stop_at > 60:
+            calls.append(None)  # the rejection happened before the interrupt
+        resumed_acc = PositionSum()
+        resumed = run_chute(QUICK_STEADY, [resumed_acc], output=out, resume=True, progress=False)
+        _same_run(result, resumed, acc, resumed_acc)
+        assert resumed.drifts["rejected_windows"] == rejected
+
+
+def test_a_drifting_window_that_ends_after_max_time_is_not_retried(unbroken, monkeypatch):
+    _first_window_drifts(monkeypatch)
+    # max_time inside the first window (3 time units long)
+    params = dataclasses.replace(QUICK_STEADY, max_time=float(np.ceil(unbroken[0].steady_time)) + 1.0)
+    acc = PositionSum()
+    result = run_chute(params, [acc], progress=False)
+    assert result.status == ChuteStatus.UNSTEADY and not result.is_steady
+    assert "rejected_windows" not in result.drifts and result.averaging_window[1] > params.max_time
+
+
 def test_arrested_run_stops_early_and_is_never_averaged():
     acc = PositionSum()
     params = ChuteParams(theta_deg=5.0, n_flow=60, box=(4.0, 4.0), contact=SOFT, max_time=100.0, n_threads=1)

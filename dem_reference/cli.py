@@ -366,6 +366,10 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
                        help="with --reference: regenerate only these runs (file stems, "
                             "e.g. reference_theta22_n2000; stopping_heights for the brackets of "
                             "h_stop)")
+    group.add_argument("--reference-seed", type=int, default=None, metavar="SEED",
+                       help="with --reference: seed every profile run with SEED instead of the dataset's "
+                            "(another trajectory of the same flows, for a statistical regeneration check: "
+                            "dem_reference.reference.compare_datasets); the stopping heights keep their seeds")
     group.add_argument("--sweep-theta-deg", type=float, nargs="+", default=None, metavar="THETA",
                        help="inclinations of a sweep (degrees)")
     group.add_argument("--sweep-n-flow", type=int, nargs="+", default=None, metavar="N",
@@ -391,6 +395,8 @@ def handle_sweep_arguments(args: argparse.Namespace) -> int | None:
         with_stopping = names is None or STOPPING_RUN_NAME in names
         if runs:
             select_runs(runs)  # bad names are refused before anything is made
+        if args.reference_seed is not None:
+            check_number("--reference-seed", args.reference_seed, low=0, integer=True)
         check_output_directory(args.reference_dir, "--reference-dir")
         check_output_directory(work, "--output")
 
@@ -408,12 +414,14 @@ def handle_sweep_arguments(args: argparse.Namespace) -> int | None:
             if runs is None or runs:
                 return run_reference(directory=args.reference_dir, work_directory=work, workers=workers,
                                      scheduler=args.scheduler, progress=not args.no_progress,
-                                     only=runs or None)
+                                     only=runs or None, seed=args.reference_seed)
             return []
 
         return _report(work, reference)
     if getattr(args, "reference_runs", None) is not None:
         raise ValueError("--reference-runs needs --reference")
+    if getattr(args, "reference_seed", None) is not None:
+        raise ValueError("--reference-seed needs --reference")
     if getattr(args, "sweep_theta_deg", None) is None:
         if getattr(args, "sweep_n_flow", None) is not None:
             raise ValueError("--sweep-n-flow needs --sweep-theta-deg")

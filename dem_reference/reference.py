@@ -411,7 +411,7 @@ def slim_profiles(profiles, fields: Sequence[str] = REFERENCE_FIELDS):
 def run_reference(directory: str | os.PathLike = "chute-reference",
                   work_directory: str | os.PathLike = "chute-reference-work",
                   workers: int = 1, scheduler=None, progress: bool = True,
-                  only: Sequence[str] | None = None):
+                  only: Sequence[str] | None = None, seed: int | None = None):
     """Run the reference dataset and write its profile files.
 
     Parameters
@@ -430,6 +430,10 @@ def run_reference(directory: str | os.PathLike = "chute-reference",
         Names (file stems, e.g. ``reference_theta22_n2000``) of the runs to regenerate;
         default all. The runs are independent, so a subset gives the same files as a full
         regeneration.
+    seed : int, optional
+        Seed of every run instead of :data:`SEED` (base and insertion): another trajectory
+        of the same flows, which :func:`compare_datasets` compares with the shipped files
+        within their statistical errors on any machine.
 
     Returns
     -------
@@ -441,6 +445,11 @@ def run_reference(directory: str | os.PathLike = "chute-reference",
     from .sweep import SweepTask, run_sweep
 
     runs = select_runs(only)  # before anything is made
+    if seed is not None:
+        from rheology.base import check_number
+
+        check_number("seed", seed, low=0, integer=True)
+        runs = [dataclasses.replace(run, params=dataclasses.replace(run.params, seed=int(seed))) for run in runs]
     target = Path(directory)
     target.mkdir(parents=True, exist_ok=True)
     tasks = [SweepTask(run.params, run.name, os.fspath(work_directory), threads_per_task=1,

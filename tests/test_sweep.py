@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,24 @@ def test_reference_run_selection():
     # every run is a single-thread run with the dataset's seed: that is what makes the
     # shipped files reproducible bit for bit
     assert all(run.params.n_threads == 1 and run.params.seed == 2013 for run in everything)
+
+
+def test_reference_seed_gives_the_same_runs_with_another_seed(tmp_path, monkeypatch, capsys):
+    import dem_reference.sweep as sweep
+    from dem_reference.reference import run_reference, select_runs
+    from solver.cli import main
+
+    captured = []
+    monkeypatch.setattr(sweep, "run_sweep", lambda tasks, **kwargs: captured.extend(tasks) or [])
+    run_reference(tmp_path / "ref", tmp_path / "work", only=["reference_theta28", "reference_theta26"], seed=2014)
+    (defined_26, defined_28) = select_runs(["reference_theta26", "reference_theta28"])
+    assert [task.name for task in captured] == ["reference_theta26", "reference_theta28"]
+    for task, run in zip(captured, (defined_26, defined_28)):
+        assert task.params == dataclasses.replace(run.params, seed=2014)
+
+    assert main(["dem", "--reference-seed", "2014", "--no-progress"]) == 2
+    assert "--reference-seed needs --reference" in capsys.readouterr().err
+    target = tmp_path / "never"
+    assert main(["dem", "--reference", "--reference-runs", "reference_theta28", "--reference-seed", "-1",
+                 "--reference-dir", str(target), "--output", str(tmp_path / "w2"), "--no-progress"]) == 2
+    assert "--reference-seed" in capsys.readouterr().err and not target.exists()

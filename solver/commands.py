@@ -200,9 +200,10 @@ def _register_compare(subparsers) -> None:
     parser.add_argument("--stopping", default=None, metavar="FILE",
                         help="DEM stopping heights (the JSON of chute dem --reference, "
                              "stopping_heights.json; default: the shipped one without files)")
-    parser.add_argument("--weakening", action="store_true",
-                        help="fit the calibrated non-local model's friction weakening too "
-                             "(its h_stop is then a fold below h_start)")
+    parser.add_argument("--weakening", action=argparse.BooleanOptionalAction, default=None,
+                        help="fit the calibrated non-local model's friction weakening too (its h_stop "
+                             "is then a fold below h_start); default: when there are stopping heights, "
+                             "whose dependence on the inclination only the weakening follows")
     parser.set_defaults(handler=run_compare)
 
 
@@ -269,8 +270,8 @@ def run_compare(args: argparse.Namespace) -> int:
         print()
     print(comparison.format_table())
     options = [] if args.coefficients == "auto" else ["--coefficients", args.coefficients]
-    if args.weakening:
-        options.append("--weakening")
+    if args.weakening is not None:
+        options.append("--weakening" if args.weakening else "--no-weakening")
     if args.width != 1.0:
         options += ["--width", f"{args.width:g}"]
     written = write_report(comparison, args.output,
@@ -324,9 +325,10 @@ def _register_calibrate(subparsers) -> None:
     parser.add_argument("--fixed-friction", action="store_true",
                         help="with --nonlocal-around calibrated: fit A and l_b only, around the friction "
                              "law calibrated on the bulk")
-    parser.add_argument("--weakening", action="store_true",
+    parser.add_argument("--weakening", action=argparse.BooleanOptionalAction, default=None,
                         help="also fit the friction weakening (delta mu, I_w) of the non-local model, "
-                             "which makes its h_stop a fold below h_start")
+                             "which makes its h_stop a fold below h_start; default: when stopping "
+                             "heights are fitted (--stopping, --stopping-weight > 0)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.set_defaults(handler=run_calibrate)
 
@@ -340,7 +342,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from rheology.calibration import PAPER_ANISOTROPIC, BulkSelection, calibrate, load_profiles
 
     from .density import LinearVolumeFraction
-    from .fluidity_calibration import STOPPING_WEIGHT, FlowObservation, calibrate_nonlocal, fit_key
+    from .fluidity_calibration import (STOPPING_WEIGHT, FlowObservation, calibrate_nonlocal, fit_key,
+                                       weakening_by_default)
 
     paths = [str(check_input_file(path, "profiles file")) for path in args.profiles]
     check_output_directory(args.output, "--output")
@@ -360,11 +363,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
         fit_friction = not (around_paper or args.fixed_friction)
         print("\nfitting the non-local fluidity (one steady solve per run and trial)...", flush=True)
         weight = STOPPING_WEIGHT if args.stopping_weight is None else args.stopping_weight
+        weakening = weakening_by_default(stopping, weight) if args.weakening is None else args.weakening
         fit = calibrate_nonlocal(observations, local, closure, stopping, stopping_weight=weight,
-                                 fit_friction=fit_friction, fit_weakening=args.weakening)
+                                 fit_friction=fit_friction, fit_weakening=weakening)
         print(fit.format_table())
         payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, weight, fit_friction,
-                                              args.weakening),
+                                              weakening),
                                **fit.to_dict()}
     os.makedirs(args.output, exist_ok=True)
     path = os.path.join(args.output, "calibration.json")

@@ -65,6 +65,7 @@ from .fluidity_calibration import (
     calibrate_nonlocal,
     fit_key,
     fit_stopping_law,
+    weakening_by_default,
 )
 from .holdup import solve_steady_for_mass
 from .problem import ChuteProblem
@@ -617,7 +618,7 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
             selection: BulkSelection | None = None, n_elements: int = 200,
             models: Sequence[ContinuumModel] = MODELS,
             stopping: Sequence[StoppingObservation] = (), stored_fits=None,
-            before_nonlocal_fit=None, weakening: bool = False) -> Comparison:
+            before_nonlocal_fit=None, weakening: bool | None = None) -> Comparison:
     """Compare each DEM profile with the steady continuum predictions of ``models``.
 
     Parameters
@@ -646,8 +647,10 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
     before_nonlocal_fit : callable, optional
         Called without arguments just before a non-local fit starts (one steady solve per run
         and trial: minutes for many runs), e.g. to tell a user why the wait.
-    weakening : bool
-        Fit the calibrated non-local model's friction weakening too (F6 of ``rheology.fluidity``).
+    weakening : bool, optional
+        Fit the calibrated non-local model's friction weakening too (F6 of ``rheology.fluidity``);
+        default: when ``stopping`` heights are given
+        (:func:`solver.fluidity_calibration.weakening_by_default`).
 
     Returns
     -------
@@ -672,7 +675,8 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
     if calibration is not None:
         closure = LinearVolumeFraction.from_fit(calibration.density)
         fits = ModelFits([FlowObservation.from_profiles(p, width, label) for p, label in loaded],
-                         closure, stopping, stored_fits, before_nonlocal_fit, fit_weakening=weakening)
+                         closure, stopping, stored_fits, before_nonlocal_fit,
+                         fit_weakening=weakening_by_default(stopping) if weakening is None else weakening)
     variants = []
     for source in source_names:
         for model in models:
@@ -817,8 +821,9 @@ FLOW_RULE_MASSES = (0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.2, 4.0, 5.0, 6.5)
 def flow_rule_curves(comparison: Comparison, n_elements: int = 60) -> dict:
     """Model Froude numbers against h/h_stop,DEM at each inclination with a DEM stopping height.
 
-    Returns ``{theta_deg: {variant label: (h/h_stop array, Fr array)}}``; every model layer
-    holds M = s M_stop (s in :data:`FLOW_RULE_MASSES`, M_stop the mass of the DEM's h_stop).
+    Returns ``{theta_deg: {variant label: (h/h_stop array, Fr array)}}`` for the calibrated
+    variants; every model layer holds M = s M_stop (s in :data:`FLOW_RULE_MASSES`, M_stop the
+    mass of the DEM's h_stop).
     """
     curves = {}
     closure = None
@@ -829,7 +834,7 @@ def flow_rule_curves(comparison: Comparison, n_elements: int = 60) -> dict:
         if not math.isfinite(mass_stop) or closure is None:
             continue
         per_variant = {}
-        for variant in comparison.variants:
+        for variant in [v for v in comparison.variants if v.source == "calibrated"]:
             ratios, froude = [], []
             for scale in FLOW_RULE_MASSES:
                 mass = scale * mass_stop
@@ -876,7 +881,8 @@ def plot_flow_rule(comparison: Comparison, curves: dict | None = None):
     ax.set_ylim(bottom=0)
     handles = [Line2D([], [], marker="o", ls="none", ms=9, color=colour[t], mec="k", label=f"DEM {t:g}°")
                for t in thetas]
-    handles += [Line2D([], [], label=v.label, **v.line_style()) for v in comparison.variants]
+    handles += [Line2D([], [], label=v.label, **v.line_style()) for v in comparison.variants
+                if any(v.label in per_variant for per_variant in curves.values())]
     ax.legend(handles=handles, fontsize=10, ncols=2)
     ax.set_title("flow rule: DEM runs and model curves at the inclinations of the DEM h_stop")
     return fig
@@ -912,7 +918,7 @@ def plot_stopping_heights(comparison: Comparison):
         rheology = variant.rheology
         if isinstance(rheology, NonlocalRheology):
             # the fold of a weakening model costs a continuation per inclination
-            curve = grid if not rheology.has_weakening else grid[::8]
+            curve = grid if not rheology.has_weakening else grid[::16]
             ax.plot(curve, [_curve_stopping_height(rheology, t) for t in curve], label=variant.label,
                     **variant.line_style())
         elif variant.source == "calibrated":

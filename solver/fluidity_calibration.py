@@ -47,7 +47,7 @@ from .problem import ChuteProblem
 
 __all__ = ["FlowObservation", "StoppingObservation", "RunFit", "NonlocalCalibration",
            "calibrate_nonlocal", "predict_observation", "StoppingLaw", "PAPER_STOPPING_LAW",
-           "fit_stopping_law", "fit_key"]
+           "fit_stopping_law", "fit_key", "weakening_by_default"]
 
 #: Fitted coefficients and their bounds.
 PARAMETERS = ("nonlocal_amplitude", "base_fluidity_length")
@@ -246,6 +246,16 @@ def predict_observation(model, observation: FlowObservation, closure, n_elements
                  error, q / observation.flow_rate - 1.0,
                  profile.surface_velocity / observation.surface_velocity - 1.0, profile.status)
     return profile, fit
+
+
+def weakening_by_default(stopping: Iterable[StoppingObservation], stopping_weight: float = STOPPING_WEIGHT) -> bool:
+    """Whether a fit fits the friction weakening unless told: when it fits stopping heights.
+
+    Without the weakening, h_stop(θ) is F5's A d/√(tan θ − μ_s) scaled by ℓ_b, whose
+    dependence on θ a fit of the profiles and h_stop at several inclinations cannot follow;
+    without stopping heights the weakening is not determined by the data.
+    """
+    return stopping_weight > 0 and any(True for _ in stopping)
 
 
 def _check_closure(closure):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import warnings
@@ -10,14 +9,15 @@ import warnings
 import numpy as np
 import pytest
 
-from rheology import AnisotropicRheology, NonlocalCoefficients
+from rheology import AnisotropicRheology
 from rheology.calibration import PARTICLE_DENSITY, synthetic_profiles
 from rheology.profiles import Profiles
 from solver.cli import main
-from solver.commands import stored_nonlocal_fits
+from solver.commands import stopping_observations, stored_nonlocal_fits
 from solver.compare import LOCAL_MODELS, compare, write_report
 from solver.density import LinearVolumeFraction
-from solver.fluidity_calibration import FlowObservation, calibrate_nonlocal
+from solver.arrest import stopping_height
+from solver.fluidity_calibration import FlowObservation, NonlocalCalibration, predict_observation
 
 SYNTHETIC_THETAS = (21.0, 22.5, 24.0, 25.5, 27.0, 28.0)
 
@@ -68,41 +68,67 @@ def test_report_files_and_json_round_trip(synthetic, tmp_path):
     assert len([p for p in written if p.endswith(".png")]) == len(runs) + 1
 
 
+def _shipped_stopping_heights():
+    try:
+        return stopping_observations()
+    except FileNotFoundError:
+        return []
+
+
 @pytest.fixture(scope="module")
-def shipped():
+def shipped_run(tmp_path_factory):
+    """``chute compare`` without arguments (the README's main job), in a fresh directory:
+    (shipped files, the comparison it reported, its working directory)."""
+    import solver.compare
+
     files = _shipped_files()
-    return files, compare(files, stored_fits=stored_nonlocal_fits())
+    reported = []
+
+    def write_report(comparison, *args, **kwargs):
+        reported.append(comparison)
+        return written_by(comparison, *args, **kwargs)
+
+    written_by = solver.compare.write_report
+    directory = tmp_path_factory.mktemp("readme")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(directory)
+        patch.setattr(solver.compare, "write_report", write_report)
+        assert main(["compare"]) == 0
+    (comparison,) = reported
+    return files, comparison, directory
 
 
-def test_shipped_data_pipeline_is_reproducible(shipped):
-    files, first = shipped
-    second = compare(files, stored_fits=stored_nonlocal_fits())
-    assert json.dumps(first.to_dict(), sort_keys=True, default=float) == json.dumps(
-        second.to_dict(), sort_keys=True, default=float)
+@pytest.fixture(scope="module")
+def shipped(shipped_run):
+    files, comparison, _ = shipped_run
+    return files, comparison
 
 
 def test_the_stored_nonlocal_fit_is_the_fit_of_the_shipped_data(shipped):
+    """The stored fit's key is a digest of the data, the calibrated local model, the stopping
+    heights and the fit's options, so a match ties the fit to this problem; its predictions,
+    made again with this code, tie it to the solver. (That the fit finds the optimum is
+    test_fluidity_calibration's: it recovers known coefficients from afar.)"""
     files, comparison = shipped
     stored = next(iter(stored_nonlocal_fits().values()))
     (used,) = comparison.nonlocal_fits
     assert used.coefficients.to_dict() == stored["coefficients"]  # the key matched
     calibration = comparison.calibration
     closure = LinearVolumeFraction.from_fit(calibration.density)
-    observations = [FlowObservation.from_profiles(Profiles.read(f), 1.0, f.name) for f in files]
-    # started at the stored values (a fit from afar is test_fluidity_calibration's): with the
-    # same data and code it stays there, far inside the standard errors (0.1 of them; the
-    # optimiser's stopping point and the last bits of the solves are all that differ)
-    start = NonlocalCoefficients(**stored["coefficients"])
-    friction = stored["fitted_friction"]
-    assert tuple(friction) == AnisotropicRheology.friction_coefficients
-    local = AnisotropicRheology(dataclasses.replace(calibration.anisotropic,
-                                                    **{n: stored["local_coefficients"][n] for n in friction}))
-    fresh = calibrate_nonlocal(observations, local, closure, initial=start, fit_friction=True)
-    for name in ("nonlocal_amplitude", "base_fluidity_length"):
-        assert abs(getattr(fresh.coefficients, name) - stored["coefficients"][name]) <= 0.1 * stored["errors"][name]
-    for name in friction:
-        found = getattr(fresh.model.local.coefficients, name)
-        assert abs(found - stored["local_coefficients"][name]) <= 0.1 * stored["errors"][name]
+    fit = NonlocalCalibration.from_dict(stored, AnisotropicRheology(calibration.anisotropic))
+    observations = {f.name: FlowObservation.from_profiles(Profiles.read(f), 1.0, f.name) for f in files}
+    assert sorted(run.label for run in fit.runs) == sorted(observations)
+    # Steady solves converge to ~1e-10 relative; 1e-6 is far above that on any CPU and far
+    # below what a change of the data, the solver or the coefficients moves.
+    for run in fit.runs:
+        _, again = predict_observation(fit.model, observations[run.label], closure)
+        assert again.model_flow_rate == pytest.approx(run.model_flow_rate, rel=1e-6), run.label
+        assert again.model_surface_velocity == pytest.approx(run.model_surface_velocity, rel=1e-6), run.label
+    # F5; or with the weakening the fold: h at its minimum over ln a, located to 1e-4, so
+    # δh/h ~ (1e-4)² times the curvature
+    tolerance = 1e-5 if fit.model.has_weakening else 1e-6
+    for theta_deg, _, _, model_height in fit.stopping:
+        assert stopping_height(fit.model, theta_deg) == pytest.approx(model_height, rel=tolerance)
 
 
 def test_shipped_data_are_steady_chute_flows(shipped):
@@ -130,17 +156,29 @@ def test_shipped_data_are_steady_chute_flows(shipped):
 
 
 def test_calibrated_models_predict_the_dem_bulk_inertial_number(shipped):
+    # in flows several h_stop deep, where a local rheology holds; thinner flows are where the
+    # local models fail (docs/validation.md)
     _, comparison = shipped
-    for item in comparison.inclinations:
+    deep = [item for item in comparison.inclinations
+            if item.dem.surface_height >= 2.5 * comparison.stopping_height(item.theta_deg)]
+    assert len(deep) >= 3
+    for item in deep:
         for model in [m for m in item.models if m.label.endswith("(calibrated)")]:
             error = item.relative_error(model, "bulk_inertial_number")
-            assert abs(error) < 0.25, (item.theta_deg, model.label, error)
+            assert abs(error) < 0.2, (item.theta_deg, model.label, error)
 
 
-def test_chute_compare_without_arguments(tmp_path, monkeypatch):
-    _shipped_files()
-    monkeypatch.chdir(tmp_path)
-    assert main(["compare"]) == 0
-    report = (tmp_path / "chute-compare" / "report.md").read_text()
+def test_chute_compare_without_arguments(shipped_run):
+    files, comparison, directory = shipped_run
+    report = (directory / "chute-compare" / "report.md").read_text()
     assert "flow rate" in report
-    assert (tmp_path / "chute-compare" / "compare_summary.png").exists()
+    for figure in ("compare_summary.png", "compare_flow_rule.png", "compare_stopping_heights.png"):
+        assert (directory / "chute-compare" / figure).exists(), figure
+    assert len(comparison.inclinations) == len(files)
+    # with the shipped stopping heights and the stored non-local fit
+    assert comparison.stopping == tuple(_shipped_stopping_heights())
+    assert [fit.coefficients.to_dict() for fit in comparison.nonlocal_fits] == [
+        fit["coefficients"] for fit in stored_nonlocal_fits().values()]
+    written = json.loads((directory / "chute-compare" / "comparison.json").read_text())
+    assert json.dumps(written, sort_keys=True) == json.dumps(
+        json.loads(json.dumps(comparison.to_dict(), default=float)), sort_keys=True)

@@ -24,18 +24,19 @@ from solver.compare import (LOCAL_MODELS, ContinuumModel, compare, plot_flow_rul
 N_ELEMENTS = 60
 
 
-def _shipped(index):
+def _shipped(name):
     from dem_reference.reference import reference_files
 
     try:
-        return reference_files()[index]
+        (path,) = [path for path in reference_files() if path.stem == name]
     except FileNotFoundError as error:  # a checkout without the dataset says so
         pytest.skip(f"shipped reference dataset absent: {error}")
+    return path
 
 
 @pytest.fixture(scope="module")
 def one_run():
-    path = _shipped(3)  # 24°, N = 1200
+    path = _shipped("reference_theta24_n1200")
     return path, compare([path], n_elements=N_ELEMENTS)
 
 
@@ -214,7 +215,7 @@ def test_stopping_heights_give_h_over_h_stop_the_flow_rule_and_the_stopping_figu
     curves = flow_rule_curves(comparison, n_elements=30)
     assert sorted(curves) == [22.0, 24.0, 26.0]
     for per_variant in curves.values():
-        assert set(per_variant) == set(comparison.model_labels)
+        assert set(per_variant) == {v.label for v in comparison.variants if v.source == "calibrated"} != set()
         for ratio, froude in per_variant.values():
             # a local rheology flows at every thickness, faster when thicker (Bagnold: Fr ∝ h)
             assert len(ratio) == len(froude) >= 5

@@ -264,8 +264,7 @@ def _check_closure(closure):
                          f"LinearVolumeFraction, got {type(closure).__name__}")
 
 
-#: Start of :func:`calibrate_nonlocal`: inside the bounds (ℓ_b > 0, where the fitted defaults
-#: of NonlocalCoefficients sit on the bound ℓ_b = 0).
+#: Start of :func:`calibrate_nonlocal`, inside the bounds (ℓ_b > 0).
 FIT_START = NonlocalCoefficients(nonlocal_amplitude=0.9, base_fluidity_length=1.0)
 
 

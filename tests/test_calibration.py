@@ -284,3 +284,37 @@ def test_chute_calibrate_fits_the_friction_law_with_the_nonlocal_coefficients_un
     assert [fit_friction for fit_friction, _ in asked] == [True, False, False]
     bulk = calibrate(paths).anisotropic
     assert asked[0][1] == bulk and asked[1][1] == bulk and asked[2][1] == PAPER_ANISOTROPIC
+
+
+def test_chute_calibrate_fits_the_weakening_when_it_fits_stopping_heights_unless_told(tmp_path, capsys,
+                                                                                      monkeypatch):
+    import solver.fluidity_calibration as fluidity_calibration
+    from dem_reference.reference import STOPPING_FILE, reference_directory
+    from solver.cli import main
+
+    stopping_file = reference_directory() / STOPPING_FILE
+    if not stopping_file.is_file():
+        pytest.skip("the shipped stopping heights are absent")
+    paths = _written_profiles(tmp_path)
+    asked = []
+
+    class Fit:
+        def format_table(self):
+            return "fit"
+
+        def to_dict(self):
+            return {}
+
+    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
+        asked.append(options["fit_weakening"])
+        return Fit()
+
+    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    stopping = ["--stopping", str(stopping_file)]
+    cases = {(): False, ("--weakening",): True, tuple(stopping): True,
+             (*stopping, "--no-weakening"): False, (*stopping, "--stopping-weight", "0"): False}
+    for flags in cases:
+        assert main(["calibrate", *paths, "--output", str(tmp_path / "out"), "--no-figures", *flags]) == 0
+    capsys.readouterr()
+    assert asked == list(cases.values())
+    assert fluidity_calibration.weakening_by_default([]) is False

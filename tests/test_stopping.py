@@ -112,21 +112,28 @@ def test_compare_datasets_measures_differences_in_units_of_their_errors(tmp_path
     from dem_reference.reference import compare_datasets, reference_directory, reference_files
     from rheology import Profiles
 
-    files = reference_files()
-    same = compare_datasets(reference_directory(), reference_directory())
-    assert same.worst() == 0.0 and not same.missing
-    # a copy whose 28° window velocity is shifted by twice the combined error
-    for path in files:
-        shutil.copy(path, tmp_path / path.name)
-    shifted = tmp_path / "reference_theta28.h5"
+    # five runs spanning the dataset's inertial numbers: enough for the calibrations
+    names = ("reference_theta21_n2000", "reference_theta23_n2000", "reference_theta26", "reference_theta27.5",
+             "reference_theta28")
+    original, copy = tmp_path / "a", tmp_path / "b"
+    original.mkdir()
+    copy.mkdir()
+    for path in reference_files(reference_directory()):
+        if path.stem in names:
+            shutil.copy(path, original / path.name)
+            shutil.copy(path, copy / path.name)
+    same = compare_datasets(original, copy)
+    assert same.worst() == 0.0 and not same.missing and len(same.runs) == len(names)
+    # the copy's 28° window velocity shifted by twice the combined error
+    shifted = copy / "reference_theta28.h5"
     profiles = Profiles.read(shifted)
     row = next(r for r in same.runs if r["name"] == "reference_theta28")
     for key in ("stationarity_u_first_half", "stationarity_u_second_half"):
         profiles.provenance[key] = float(profiles.provenance[key]) + 2.0 * row["error"]
     profiles.write(shifted)
-    check = compare_datasets(reference_directory(), tmp_path)
+    check = compare_datasets(original, copy)
     moved = next(r for r in check.runs if r["name"] == "reference_theta28")
     assert moved["sigma"] == pytest.approx(2.0, rel=1e-9)
     assert all(r["sigma"] == 0.0 for r in check.runs if r["name"] != "reference_theta28")
-    (tmp_path / "reference_theta21_n2000.h5").unlink()
-    assert compare_datasets(reference_directory(), tmp_path).missing == ("reference_theta21_n2000.h5",)
+    (copy / "reference_theta21_n2000.h5").unlink()
+    assert compare_datasets(original, copy).missing == ("reference_theta21_n2000.h5",)

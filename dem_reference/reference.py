@@ -11,8 +11,9 @@ dem_reference/data/reference`` regenerates it (:func:`run_reference`; without
 their seeds with one numba thread per run, so a regeneration on the same CPU reproduces the
 files of this definition bit for bit (only the ``created`` and wall-time attributes differ);
 on another CPU the chaotic trajectories differ and the files agree statistically
-(:func:`compare_datasets`). The shipped files were made with the eight inclinations' earlier
-settings, which their provenance attributes record (``docs/validation.md``).
+(:func:`compare_datasets`; ``run_reference(seed=...)`` gives another trajectory of the same
+runs on any machine). Each file's provenance attributes record its settings
+(``docs/validation.md``).
 
 The runs (:func:`reference_runs`; measurements in ``docs/validation.md``), all in a 10 × 5
 box: N = 2000 flowing particles (h ≈ 36 d) at 21°, 22° and 23°; N = 1200 (h ≈ 22 d) at 24°;
@@ -47,10 +48,11 @@ the flowing layers (:mod:`dem_reference.stopping`).
 
 Shipped files keep the fields the calibration and the comparison use plus the contact and
 kinetic stress, traction, granular temperature and coordination number
-(:data:`REFERENCE_FIELDS`, 290–670 kB per file); the fabric, the reduced kinetic stress (Eq 34:
-already inside ``stress``), the objective descriptors and the raw moments are dropped — they
-are in the full-size profiles that ``chute dem --reference`` leaves in its work directory,
-and the descriptors are recomputed from the tensors by ``rheology.tensors.decompose``.
+(:data:`REFERENCE_FIELDS`; 0.29–1.08 MB per file, 10.9 MB in all); the fabric, the reduced
+kinetic stress (Eq 34: already inside ``stress``), the objective descriptors and the raw
+moments are dropped — they are in the full-size profiles that ``chute dem --reference``
+leaves in its work directory, and the descriptors are recomputed from the tensors by
+``rheology.tensors.decompose``.
 """
 
 from __future__ import annotations

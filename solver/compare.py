@@ -779,8 +779,11 @@ def plot_summary(comparison: Comparison):
             friction.plot(grid[inside], rheology.friction(grid[inside]),
                           label=variant.label, **variant.line_style())
     friction.plot(I_dem, mu_dem, "ko", ms=8, label="DEM runs", zorder=3)
-    for item, I, mu in zip(items, I_dem, mu_dem):
-        friction.annotate(f"{item.theta_deg:g}°", (I, mu), textcoords="offset points",
+    # one label per inclination (runs of several depths share θ), at its largest bulk I
+    for theta in sorted({item.theta_deg for item in items}):
+        at = [k for k, item in enumerate(items) if item.theta_deg == theta]
+        k = max(at, key=lambda j: I_dem[j] if math.isfinite(I_dem[j]) else -math.inf)
+        friction.annotate(f"{theta:g}°", (I_dem[k], mu_dem[k]), textcoords="offset points",
                           xytext=(6, -12), fontsize=10)
     friction.set_xlabel("bulk inertial number I")
     friction.set_ylabel(r"friction $\mu = \tan\theta$")
@@ -855,8 +858,9 @@ def flow_rule_curves(comparison: Comparison, n_elements: int = 60) -> dict:
 @styled
 def plot_flow_rule(comparison: Comparison, curves: dict | None = None):
     """Pouliquen's flow rule: Froude number Fr = ū/√(g h cos θ) against h/h_stop,DEM(θ), DEM
-    runs as markers (one colour per inclination), each calibrated model variant's curve at the
-    inclinations with a measured h_stop (:func:`flow_rule_curves`). Returns a Figure.
+    runs as markers (one colour per inclination), each calibrated model variant's curve (one
+    line style per model, in the colour of its inclination) at the inclinations with a
+    measured h_stop (:func:`flow_rule_curves`). Returns a Figure.
     """
     from matplotlib.lines import Line2D
 
@@ -870,19 +874,19 @@ def plot_flow_rule(comparison: Comparison, curves: dict | None = None):
         h_stop = comparison.stopping_height(item.theta_deg)
         fr = _froude(dem.summary["flow_rate"], dem.mass, dem.surface_height, item.theta_deg)
         ax.plot(dem.surface_height / h_stop, fr, "o", ms=9, color=colour[item.theta_deg], mec="k")
-    styles = {variant.label: variant.line_style() for variant in comparison.variants}
+    # a curve has its inclination's colour, as the DEM points; the models differ by line style
+    drawn = [v for v in comparison.variants if any(v.label in per_variant for per_variant in curves.values())]
+    dashes = {v.label: style for v, style in zip(drawn, ("-", "--", ":", "-."))}
     for theta, per_variant in curves.items():
         for label, (ratio, fr) in per_variant.items():
-            style = dict(styles[label])
-            ax.plot(ratio, fr, **style, alpha=0.8)
+            ax.plot(ratio, fr, ls=dashes.get(label, "-"), lw=2.2, color=colour.get(theta, "k"), alpha=0.9)
     ax.set_xlabel(r"$h/h_{stop}(\theta)$ (DEM stopping height)")
     ax.set_ylabel(r"Froude number $\bar u/\sqrt{g h \cos\theta}$")
     ax.set_xlim(left=0)
     ax.set_ylim(bottom=0)
     handles = [Line2D([], [], marker="o", ls="none", ms=9, color=colour[t], mec="k", label=f"DEM {t:g}°")
                for t in thetas]
-    handles += [Line2D([], [], label=v.label, **v.line_style()) for v in comparison.variants
-                if any(v.label in per_variant for per_variant in curves.values())]
+    handles += [Line2D([], [], ls=dashes[v.label], lw=2.2, color="k", label=v.label) for v in drawn]
     ax.legend(handles=handles, fontsize=10, ncols=2)
     ax.set_title("flow rule: DEM runs and model curves at the inclinations of the DEM h_stop")
     return fig

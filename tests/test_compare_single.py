@@ -148,6 +148,11 @@ def test_summary_figure_plots_runs_as_markers_against_the_inertial_number():
     dem = [line for line in friction.get_lines() if line.get_linestyle() == "None"]
     np.testing.assert_allclose(dem[0].get_ydata(),
                                np.tan(np.radians([22.0, 24.0, 26.0, 28.0])))
+    assert sorted(text.get_text() for text in friction.texts) == ["22°", "24°", "26°", "28°"]
+    # a second run at 24° (another depth) adds a marker, not a second label on top of the first
+    deeper = synthetic_profiles(model, 24.0, height=30.0, noise=0.002, seed=9)
+    friction = plot_summary(compare([*runs, deeper], n_elements=N_ELEMENTS, models=LOCAL_MODELS)).axes[0]
+    assert sorted(text.get_text() for text in friction.texts) == ["22°", "24°", "26°", "28°"]
 
 
 def test_figures_leave_the_users_backend_and_pyplot_alone(tmp_path):

@@ -48,7 +48,7 @@ the flowing layers (:mod:`dem_reference.stopping`).
 
 Shipped files keep the fields the calibration and the comparison use plus the contact and
 kinetic stress, traction, granular temperature and coordination number
-(:data:`REFERENCE_FIELDS`; 0.29–1.08 MB per file, 10.9 MB in all); the fabric, the reduced
+(:data:`REFERENCE_FIELDS`; 0.29–0.74 MB per file, 8.1 MB in all); the fabric, the reduced
 kinetic stress (Eq 34: already inside ``stress``), the objective descriptors and the raw
 moments are dropped — they are in the full-size profiles that ``chute dem --reference``
 leaves in its work directory, and the descriptors are recomputed from the tensors by

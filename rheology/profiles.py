@@ -599,7 +599,10 @@ def _write_set(f, s: ProfileSet) -> None:
         ds.make_scale(label)
         scales[label] = ds
     for field, values in s.fields.items():
-        ds = group.create_dataset(field, data=values, fletcher32=True)
+        # one chunk per field (the checksum needs chunked storage; h5py's guessed chunks pad
+        # a profile's few hundred rows by a third)
+        chunks = tuple(max(1, n) for n in np.shape(values)) or None
+        ds = group.create_dataset(field, data=values, fletcher32=True, chunks=chunks)
         ds.attrs["units"] = s.units_of(field)
         spec = FIELD_SPECS.get(field)
         ds.attrs["description"] = spec.description if spec else ""

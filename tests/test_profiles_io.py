@@ -69,6 +69,19 @@ def test_dem_round_trip(tmp_path):
         assert f["w_1/stress"].shape == (15, 3, 3)
 
 
+def test_fields_are_stored_without_padding(tmp_path):
+    # a checksummed field is one chunk of its own size: the file holds the data, its
+    # checksums and metadata, not a third more of padding (h5py's guessed chunks)
+    rng = np.random.default_rng(1)
+    path = tmp_path / "profiles.h5"
+    Profiles([dem_set(1.0, rng, n=423)]).write(path)
+    with h5py.File(path) as f:
+        for name, ds in f["w_1"].items():
+            if ds.dtype.kind == "f":
+                assert ds.fletcher32, name
+                assert ds.id.get_storage_size() <= ds.size * ds.dtype.itemsize + 8, name
+
+
 def test_continuum_profile_fits_the_same_schema(tmp_path):
     solution = Profiles([continuum_set()], provenance={"rheology": "mu-i"}, source="solver")
     path = tmp_path / "solution.h5"

@@ -152,7 +152,14 @@ class RunFit:
     status: str
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        """The fields, non-finite numbers as None (strict JSON)."""
+        return {key: (None if isinstance(value, float) and not math.isfinite(value) else value)
+                for key, value in self.__dict__.items()}
+
+    @classmethod
+    def from_dict(cls, data) -> "RunFit":
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{key: (math.nan if value is None else value) for key, value in data.items()})
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,7 +201,8 @@ class NonlocalCalibration:
                 "around": dict(self.around or self.model.local.coefficients.to_dict()),
                 "fitted_friction": list(self.fitted_friction),
                 "runs": [r.to_dict() for r in self.runs],
-                "stopping": [dict(zip(("theta_deg", "dem_height", "dem_half_width", "model_height"), s))
+                "stopping": [dict(zip(("theta_deg", "dem_height", "dem_half_width", "model_height"),
+                                      (*s[:3], s[3] if math.isfinite(s[3]) else None)))
                              for s in self.stopping],
                 "rms": self.rms}
 
@@ -211,9 +219,9 @@ class NonlocalCalibration:
         stored_local = dict(data["local_coefficients"])
         fitted_local = _with_friction(local, fitted, [stored_local[n] for n in fitted]) if fitted else local
         model = NonlocalRheology(fitted_local, NonlocalCoefficients.from_dict(dict(data["coefficients"])))
-        runs = tuple(RunFit(**run) for run in data["runs"])
-        stopping = tuple((s["theta_deg"], s["dem_height"], s["dem_half_width"], s["model_height"])
-                         for s in data["stopping"])
+        runs = tuple(RunFit.from_dict(run) for run in data["runs"])
+        stopping = tuple((s["theta_deg"], s["dem_height"], s["dem_half_width"],
+                          math.nan if s["model_height"] is None else s["model_height"]) for s in data["stopping"])
         return cls(model, dict(data["errors"]), runs, stopping, float(data["rms"]), around, fitted)
 
     def format_table(self) -> str:
@@ -230,6 +238,7 @@ class NonlocalCalibration:
                          f"(from {self.around[name]:.4f})")
         for theta, h, dh, hm in self.stopping:
             lines.append(f"  h_stop({theta:g}°): DEM {h:.2f} ± {dh:.2f}, model {hm:.2f} ({hm / h - 1:+.1%})")
+        lines += [f"  {run.label}: {run.status}" for run in self.runs if not math.isfinite(run.model_flow_rate)]
         return "\n".join(lines)
 
 
@@ -256,6 +265,25 @@ def weakening_by_default(stopping: Iterable[StoppingObservation], stopping_weigh
     without stopping heights the weakening is not determined by the data.
     """
     return stopping_weight > 0 and any(True for _ in stopping)
+
+
+def _predicted_run(model, observation: FlowObservation, closure) -> RunFit:
+    """The fitted model against a run; a run the model has no steady flow for (a missed
+    run of the fit) is reported so, with NaN values, rather than ending the calibration."""
+    try:
+        return predict_observation(model, observation, closure)[1]
+    except (NoSteadyFlowError, RuntimeError) as error:
+        nan = math.nan
+        return RunFit(observation.label, observation.theta_deg, nan, nan, nan, nan, nan, nan,
+                      f"no steady solution: {error}")
+
+
+def _model_stopping_height(model, theta_deg: float) -> float:
+    """The fitted model's h_stop, NaN where the continuation does not find the fold."""
+    try:
+        return stopping_height(model, theta_deg)
+    except RuntimeError:
+        return math.nan
 
 
 def _check_closure(closure):
@@ -421,8 +449,8 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     error_map = {n: float(e) for n, e in zip(reported, errors)}
     if not fit_ell:
         error_map["base_fluidity_length"] = 0.0
-    runs = tuple(predict_observation(model, obs, closure)[1] for obs in observations)
-    stopping_table = tuple((s.theta_deg, s.height, s.half_width, stopping_height(model, s.theta_deg))
+    runs = tuple(_predicted_run(model, obs, closure) for obs in observations)
+    stopping_table = tuple((s.theta_deg, s.height, s.half_width, _model_stopping_height(model, s.theta_deg))
                            for s in stopping)
     return NonlocalCalibration(model, error_map, runs, stopping_table,
                                float(np.sqrt(np.mean(result.fun ** 2))), local.coefficients.to_dict(), friction)

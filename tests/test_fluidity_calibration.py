@@ -1,5 +1,6 @@
 """Calibration of the non-local coefficients: it recovers the model that made the data."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -116,3 +117,31 @@ def test_a_stored_fit_is_found_again_after_last_bit_differences_only():
     assert fit_key(runs[:1], LOCAL, CLOSURE, []) != key
     assert fit_key(runs, LOCAL, CLOSURE, [StoppingObservation(24.0, 3.0, 0.2)]) != key
     assert fit_key(runs, LOCAL, CLOSURE, [], stopping_weight=2.0) != key
+
+
+def test_a_run_the_fitted_model_cannot_solve_is_reported_not_raised(monkeypatch):
+    # (with the weakening, the continuation through the fold can lose the flowing branch of a
+    # run: solver.FlowingBranch raises RuntimeError; the fit counts such a run as missed)
+    import json
+
+    import solver.fluidity_calibration as fluidity_calibration
+
+    model = NonlocalRheology(LOCAL, TRUE)
+    runs = [_observation(model, theta, mass, f"{theta}-{mass}") for theta, mass in ((24, 9.0), (26, 7.0))]
+    predicted = fluidity_calibration.predict_observation
+
+    def lose_the_branch_of_the_26_degree_run(model, observation, closure, **kwargs):
+        if observation.theta_deg == 26:
+            raise RuntimeError("FlowingBranch at theta = 26 deg: the continuation lost the flowing branch")
+        return predicted(model, observation, closure, **kwargs)
+
+    monkeypatch.setattr(fluidity_calibration, "predict_observation", lose_the_branch_of_the_26_degree_run)
+    fit = calibrate_nonlocal(runs, LOCAL, CLOSURE, n_elements=60, initial=TRUE, fixed_base_fluidity_length=1.2)
+    flowing, missed = fit.runs
+    assert flowing.status == "flowing" and math.isfinite(flowing.model_flow_rate)
+    assert missed.status.startswith("no steady solution: FlowingBranch") and math.isnan(missed.model_flow_rate)
+    assert "26-7.0: no steady solution" in fit.format_table()
+    stored = json.loads(json.dumps(fit.to_dict(), allow_nan=False))  # strict JSON: None, not NaN
+    again = NonlocalCalibration.from_dict(stored, LOCAL)
+    assert math.isnan(again.runs[1].model_flow_rate)
+    assert [run.to_dict() for run in again.runs] == [run.to_dict() for run in fit.runs]

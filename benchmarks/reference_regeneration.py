@@ -33,7 +33,10 @@ def main(argv=None) -> int:
     if len(args.directories) > 2:
         parser.error("give one or two directories")
     a, b = ([reference_directory()] + args.directories)[-2:]
-    check = compare_datasets(a, b, width=args.width)
+    try:
+        check = compare_datasets(a, b, width=args.width)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
     print(f"a = {a}\nb = {b}\n")
     print(check.format_table())
     worst = check.worst()

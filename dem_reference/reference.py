@@ -9,7 +9,8 @@ when it is given no files. ``chute dem --reference --reference-dir
 dem_reference/data/reference`` regenerates it (:func:`run_reference`; without
 ``--reference-dir`` the files go to ``./chute-reference``): the runs are deterministic for
 their seeds with one numba thread per run, so a regeneration on the same CPU reproduces the
-files of this definition bit for bit (only the ``created`` and wall-time attributes differ);
+data of this definition bit for bit (of the attributes, the ``created`` and wall-time ones
+and the content digest over them differ);
 on another CPU the chaotic trajectories differ and the files agree statistically
 (:func:`compare_datasets`; ``run_reference(seed=...)`` gives another trajectory of the same
 runs on any machine). Each file's provenance attributes record its settings

@@ -35,8 +35,8 @@ from . import forms
 from .density import PARTICLE_DENSITY, ConstantVolumeFraction
 from .discretisation import mesh_nodes
 
-__all__ = ["FlowingBranch", "BranchPoint", "stopping_height", "BRANCH_ELEMENTS", "BRANCH_GRADING",
-           "MAX_STOPPING_HEIGHT"]
+__all__ = ["FlowingBranch", "BranchPoint", "stopping_height", "stopping_height_or_nan", "BRANCH_ELEMENTS",
+           "BRANCH_GRADING", "MAX_STOPPING_HEIGHT"]
 
 #: Elements of the branch's discretisation of the unit interval, and their grading towards
 #: the free surface (those of ChuteProblem's default mesh grading); h_stop converges at first
@@ -359,6 +359,8 @@ def stopping_height(model: NonlocalRheology, theta_deg: float, density=None, *,
         For a model that is not a ``NonlocalRheology`` or invalid arguments.
     NoSteadyFlowError
         At or above the model's μ_max (no steady flow at any thickness).
+    RuntimeError
+        With weakening, if the continuation loses the flowing branch before its fold.
     """
     from .steady import check_steady_flow_exists
 
@@ -369,3 +371,12 @@ def stopping_height(model: NonlocalRheology, theta_deg: float, density=None, *,
         return model.starting_height(theta_deg)
     fold = branch.fold()
     return math.inf if fold is None else fold.height
+
+
+def stopping_height_or_nan(model: NonlocalRheology, theta_deg: float, **options) -> float:
+    """:func:`stopping_height`, NaN where the continuation loses the flowing branch before
+    its fold (its ``RuntimeError``): for tables and curves over many inclinations."""
+    try:
+        return stopping_height(model, theta_deg, **options)
+    except RuntimeError:
+        return math.nan

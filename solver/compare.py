@@ -55,7 +55,7 @@ from rheology.calibration_plots import new_figure, save_figure, styled
 from rheology.errors import NoSteadyFlowError
 from rheology.profiles import Profiles
 
-from .arrest import stopping_height
+from .arrest import stopping_height_or_nan
 from .density import ConstantVolumeFraction, LinearVolumeFraction
 from .fluidity_calibration import (
     PAPER_STOPPING_LAW,
@@ -462,9 +462,10 @@ class Comparison:
                 f"{v.label}" for v in self.variants if isinstance(v.rheology, NonlocalRheology)) + " |",
                 "|---|---|" + "---|" * sum(isinstance(v.rheology, NonlocalRheology) for v in self.variants)]
             for st in self.stopping:
-                heights = [stopping_height(v.rheology, st.theta_deg) for v in self.variants
+                heights = [stopping_height_or_nan(v.rheology, st.theta_deg) for v in self.variants
                            if isinstance(v.rheology, NonlocalRheology)]
-                cells = [f"{h:.2f} ({h / st.height - 1:+.1%})" for h in heights]
+                cells = ["fold not found" if math.isnan(h) else f"{h:.2f} ({h / st.height - 1:+.1%})"
+                         for h in heights]
                 out.append(f"| {st.theta_deg:g} | {st.height:.2f} ± {st.half_width:.2f} | "
                            + " | ".join(cells) + " |")
         return out
@@ -892,14 +893,6 @@ def plot_flow_rule(comparison: Comparison, curves: dict | None = None):
     return fig
 
 
-def _curve_stopping_height(rheology, theta_deg: float) -> float:
-    """h_stop for a curve: NaN (a gap) where the fold of a weakening model is not found."""
-    try:
-        return stopping_height(rheology, theta_deg)
-    except RuntimeError:
-        return math.nan
-
-
 @styled
 def plot_stopping_heights(comparison: Comparison):
     """h_stop(θ): the DEM brackets, each non-local variant's (``solver.stopping_height``), Eq 2 fitted to the DEM and Eq 2
@@ -923,7 +916,7 @@ def plot_stopping_heights(comparison: Comparison):
         if isinstance(rheology, NonlocalRheology):
             # the fold of a weakening model costs a continuation per inclination
             curve = grid if not rheology.has_weakening else grid[::16]
-            ax.plot(curve, [_curve_stopping_height(rheology, t) for t in curve], label=variant.label,
+            ax.plot(curve, [stopping_height_or_nan(rheology, t) for t in curve], label=variant.label,
                     **variant.line_style())
         elif variant.source == "calibrated":
             arrest = math.degrees(math.atan(rheology.friction_bounds[0]))

@@ -40,7 +40,7 @@ from rheology.errors import NoSteadyFlowError
 from rheology.fluidity import NonlocalCoefficients, NonlocalRheology
 from rheology.profiles import Profiles
 
-from .arrest import stopping_height
+from .arrest import stopping_height, stopping_height_or_nan
 from .density import PARTICLE_DENSITY, ConstantVolumeFraction, LinearVolumeFraction
 from .holdup import solve_steady_for_mass
 from .problem import ChuteProblem
@@ -257,14 +257,14 @@ def predict_observation(model, observation: FlowObservation, closure, n_elements
     return profile, fit
 
 
-def weakening_by_default(stopping: Iterable[StoppingObservation], stopping_weight: float = STOPPING_WEIGHT) -> bool:
+def weakening_by_default(stopping: Sequence[StoppingObservation], stopping_weight: float = STOPPING_WEIGHT) -> bool:
     """Whether a fit fits the friction weakening unless told: when it fits stopping heights.
 
     Without the weakening, h_stop(θ) is F5's A d/√(tan θ − μ_s) scaled by ℓ_b, whose
     dependence on θ a fit of the profiles and h_stop at several inclinations cannot follow;
     without stopping heights the weakening is not determined by the data.
     """
-    return stopping_weight > 0 and any(True for _ in stopping)
+    return stopping_weight > 0 and len(stopping) > 0
 
 
 def _predicted_run(model, observation: FlowObservation, closure) -> RunFit:
@@ -276,14 +276,6 @@ def _predicted_run(model, observation: FlowObservation, closure) -> RunFit:
         nan = math.nan
         return RunFit(observation.label, observation.theta_deg, nan, nan, nan, nan, nan, nan,
                       f"no steady solution: {error}")
-
-
-def _model_stopping_height(model, theta_deg: float) -> float:
-    """The fitted model's h_stop, NaN where the continuation does not find the fold."""
-    try:
-        return stopping_height(model, theta_deg)
-    except RuntimeError:
-        return math.nan
 
 
 def _check_closure(closure):
@@ -396,7 +388,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     heights = [None] * len(observations)  # the last height of each run: a close start
     # a trial friction law without a steady flow, or (with weakening) a trial whose flowing
     # branch the continuation loses: the run or the stopping height counts as missed (the
-    # fitted model's own solves, below, still raise)
+    # fitted model's, below, are reported without a steady solution or as NaN)
     missed_errors = (NoSteadyFlowError, RuntimeError) if fit_weakening else (NoSteadyFlowError,)
 
     def residuals(x):
@@ -450,7 +442,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     if not fit_ell:
         error_map["base_fluidity_length"] = 0.0
     runs = tuple(_predicted_run(model, obs, closure) for obs in observations)
-    stopping_table = tuple((s.theta_deg, s.height, s.half_width, _model_stopping_height(model, s.theta_deg))
+    stopping_table = tuple((s.theta_deg, s.height, s.half_width, stopping_height_or_nan(model, s.theta_deg))
                            for s in stopping)
     return NonlocalCalibration(model, error_map, runs, stopping_table,
                                float(np.sqrt(np.mean(result.fun ** 2))), local.coefficients.to_dict(), friction)

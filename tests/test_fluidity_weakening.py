@@ -9,7 +9,7 @@ import pytest
 
 from rheology import AnisotropicRheology, MuIRheology, NonlocalCoefficients, NonlocalRheology
 from solver import ChuteProblem, solve_steady, solve_transient
-from solver.arrest import FlowingBranch, stopping_height
+from solver.arrest import FlowingBranch, stopping_height, stopping_height_or_nan
 
 WEAK = NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0,
                             weakening_friction=0.1, weakening_inertial_number=0.1)
@@ -201,6 +201,22 @@ def test_bad_stopping_height_arguments_are_refused():
         stopping_height(_model(), 24.0, n_elements=2)
     with pytest.raises(ValueError, match="mesh_grading must be >= 1"):
         stopping_height(_model(), 24.0, mesh_grading=0.5)
+
+
+def test_a_lost_branch_is_nan_for_tables_and_curves_and_an_error_otherwise(monkeypatch):
+    model = _model()
+    found = stopping_height(model, 24.0)
+    assert stopping_height_or_nan(model, 24.0) == found
+
+    def lost(self):
+        raise RuntimeError("FlowingBranch at theta = 24 deg: the continuation lost the flowing branch")
+
+    monkeypatch.setattr(FlowingBranch, "fold", lost)
+    with pytest.raises(RuntimeError, match="lost the flowing branch"):
+        stopping_height(model, 24.0)
+    assert math.isnan(stopping_height_or_nan(model, 24.0))
+    with pytest.raises(ValueError, match="theta_deg must lie in"):  # bad input is still refused
+        stopping_height_or_nan(model, 95.0)
 
 
 def test_calibration_with_weakening_recovers_the_generating_coefficients():

@@ -36,7 +36,9 @@ less than ~4° above θ_stop keep slowing down for hundreds of time units). The 
   with N ≥ 1000, 300 for the N = 2000 runs), waiting at most ``MAX_TIME`` = 2000;
 - the averaging window is ``AVERAGING_TIME`` = 200 time units with a snapshot every
   ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
-  which the noise of the profiles reflects; a window whose drifts fail the detector's test
+  which the noise of the profiles reflects — and ``THIN_AVERAGING_TIME`` = 1000 time units
+  for the runs with N < ``THIN_N_FLOW`` = 1000 (h ≲ 18 d), whose mean velocity wanders by
+  10–20 % over a few hundred time units (they wait at most ``THIN_MAX_TIME`` = 3500); a window whose drifts fail the detector's test
   is rejected and the detector looks again (``dem_reference.chute``), so a slow fluctuation
   of a thin flow delays its profiles instead of losing them; stationarity over the window is
   also recorded from block averages of the mean velocity (first half vs second half,
@@ -70,6 +72,9 @@ __all__ = [
     "REFERENCE_N_FLOW",
     "REFERENCE_THETAS_DEG",
     "AVERAGING_TIME",
+    "THIN_N_FLOW",
+    "THIN_AVERAGING_TIME",
+    "THIN_MAX_TIME",
     "RUN_IN_TIME",
     "DRIFT_SIGNIFICANCE",
     "THICKNESS_SERIES",
@@ -103,6 +108,13 @@ REFERENCE_N_FLOW = 600
 REFERENCE_THETAS_DEG = (26.0, 26.5, 27.5, 28.0)
 #: Averaging window after the steady detection (time units; paper: 500).
 AVERAGING_TIME = 200.0
+#: Runs with fewer flowing particles than this (h ≲ 18 d) average over ``THIN_AVERAGING_TIME``:
+#: their window-mean velocity differs between two trajectories by up to 20 % over 200 time
+#: units (``benchmarks/reference_regeneration.py``), and they are cheap. ``THIN_MAX_TIME``
+#: leaves room for one rejected window.
+THIN_N_FLOW = 1000
+THIN_AVERAGING_TIME = 1000.0
+THIN_MAX_TIME = 3500.0
 #: Time between coarse-grained snapshots (paper: t_c/2 = 0.0025).
 SNAPSHOT_INTERVAL = 0.05
 #: Every run flows at least this long before the detector looks (ChuteParams.run_in_time):
@@ -178,8 +190,10 @@ class ReferenceRun:
 def _params(theta_deg: float, n_flow: int = REFERENCE_N_FLOW, steady_window: float = STEADY_WINDOW):
     from .chute import ChuteParams
 
-    return ChuteParams(theta_deg=theta_deg, n_flow=n_flow, box=REFERENCE_BOX,
-                       seed=SEED, max_time=MAX_TIME, averaging_time=AVERAGING_TIME,
+    thin = n_flow < THIN_N_FLOW
+    return ChuteParams(theta_deg=theta_deg, n_flow=n_flow, box=REFERENCE_BOX, seed=SEED,
+                       max_time=THIN_MAX_TIME if thin else MAX_TIME,
+                       averaging_time=THIN_AVERAGING_TIME if thin else AVERAGING_TIME,
                        snapshot_interval=SNAPSHOT_INTERVAL, steady_window=steady_window,
                        run_in_time=RUN_IN_TIME, drift_significance=DRIFT_SIGNIFICANCE, n_threads=1)
 

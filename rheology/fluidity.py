@@ -105,8 +105,8 @@ class NonlocalCoefficients(CoefficientsMixin):
 
     Defaults: A and ℓ_b fitted to the velocity profiles of the shipped reference DEM dataset
     around the paper's anisotropic coefficients, ``chute calibrate
-    dem_reference/data/reference/*.h5 --nonlocal-around paper``: A = 0.581 ± 0.010,
-    ℓ_b = 0.67 ± 0.06 d (``docs/validation.md``). t₀ is not calibrated: steady flows and
+    dem_reference/data/reference/*.h5 --nonlocal-around paper``: A = 0.485 ± 0.006,
+    ℓ_b = 0.35 ± 0.03 d (``docs/validation.md``). t₀ is not calibrated: steady flows and
     h_stop do not depend on it.
 
     Parameters
@@ -124,8 +124,8 @@ class NonlocalCoefficients(CoefficientsMixin):
         I_w of (F6), > 0: the inertial number of the largest drop.
     """
 
-    nonlocal_amplitude: float = 0.581
-    base_fluidity_length: float = 0.666
+    nonlocal_amplitude: float = 0.485
+    base_fluidity_length: float = 0.349
     fluidity_time: float = 1.0
     weakening_friction: float = 0.0
     weakening_inertial_number: float = 0.1

@@ -157,3 +157,23 @@ def test_reference_seed_gives_the_same_runs_with_another_seed(tmp_path, monkeypa
     assert main(["dem", "--reference", "--reference-runs", "reference_theta28", "--reference-seed", "-1",
                  "--reference-dir", str(target), "--output", str(tmp_path / "w2"), "--no-progress"]) == 2
     assert "--reference-seed" in capsys.readouterr().err and not target.exists()
+
+
+def test_every_shipped_file_is_a_run_of_the_current_definition():
+    """The shipped profiles were made with the parameters ``chute dem --reference`` runs now
+    (a change of the definition without a regeneration fails here), and the thin runs average
+    over the longer window."""
+    from dem_reference.chute import ChuteParams
+    from dem_reference.reference import (AVERAGING_TIME, THIN_AVERAGING_TIME, THIN_N_FLOW, reference_files,
+                                         reference_runs)
+    from rheology.profiles import Profiles
+
+    shipped = {path.stem: path for path in reference_files()}
+    definition = {run.name: run.params for run in reference_runs()}
+    assert sorted(shipped) == sorted(definition)
+    for name, params in definition.items():
+        provenance = Profiles.read(shipped[name]).provenance
+        assert ChuteParams.from_dict(provenance["chute_params"]) == params, name
+        window = THIN_AVERAGING_TIME if params.n_flow < THIN_N_FLOW else AVERAGING_TIME
+        assert params.averaging_time == window
+        assert provenance["averaging_window"] == pytest.approx(window, rel=1e-3), name

@@ -37,8 +37,8 @@ less than ~4° above θ_stop keep slowing down for hundreds of time units). The 
 - the averaging window is ``AVERAGING_TIME`` = 200 time units with a snapshot every
   ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
   which the noise of the profiles reflects — and ``THIN_AVERAGING_TIME`` = 1000 time units
-  for the runs with N < ``THIN_N_FLOW`` = 1000 (h ≲ 18 d), whose mean velocity wanders by
-  10–20 % over a few hundred time units (they wait at most ``THIN_MAX_TIME`` = 3500); a window whose drifts fail the detector's test
+  for the runs with N < ``THIN_N_FLOW`` = 1000 (h ≲ 18 d), whose mean velocity wanders over
+  hundreds of time units (they wait at most ``THIN_MAX_TIME`` = 3500); a window whose drifts fail the detector's test
   is rejected and the detector looks again (``dem_reference.chute``), so a slow fluctuation
   of a thin flow delays its profiles instead of losing them; stationarity over the window is
   also recorded from block averages of the mean velocity (first half vs second half,
@@ -109,9 +109,8 @@ REFERENCE_THETAS_DEG = (26.0, 26.5, 27.5, 28.0)
 #: Averaging window after the steady detection (time units; paper: 500).
 AVERAGING_TIME = 200.0
 #: Runs with fewer flowing particles than this (h ≲ 18 d) average over ``THIN_AVERAGING_TIME``:
-#: their window-mean velocity differs between two trajectories by up to 20 % over 200 time
-#: units (``benchmarks/reference_regeneration.py``), and they are cheap. ``THIN_MAX_TIME``
-#: leaves room for one rejected window.
+#: their mean velocity wanders over hundreds of time units, and they are cheap.
+#: ``THIN_MAX_TIME`` leaves room for one rejected window.
 THIN_N_FLOW = 1000
 THIN_AVERAGING_TIME = 1000.0
 THIN_MAX_TIME = 3500.0

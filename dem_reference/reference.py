@@ -38,11 +38,11 @@ less than ~4° above θ_stop keep slowing down for hundreds of time units). The 
   ``SNAPSHOT_INTERVAL`` = 0.05 — shorter than the paper's 500 time units at every t_c/2,
   which the noise of the profiles reflects — and ``THIN_AVERAGING_TIME`` = 1000 time units
   for the runs with N < ``THIN_N_FLOW`` = 1000 (h ≲ 18 d), whose mean velocity wanders over
-  hundreds of time units (they wait at most ``THIN_MAX_TIME`` = 3500); a window whose drifts fail the detector's test
-  is rejected and the detector looks again (``dem_reference.chute``), so a slow fluctuation
-  of a thin flow delays its profiles instead of losing them; stationarity over the window is
-  also recorded from block averages of the mean velocity (first half vs second half,
-  provenance attributes ``stationarity_*``).
+  hundreds of time units (they wait at most ``THIN_MAX_TIME`` = 3500); a window whose
+  drifts fail the detector's test is rejected and the detector looks again
+  (``dem_reference.chute``), so a slow fluctuation of a thin flow delays its profiles instead
+  of losing them; stationarity over the window is also recorded from block averages of the
+  mean velocity (first half vs second half, provenance attributes ``stationarity_*``).
 
 Stopping heights: at each inclination of :data:`STOPPING_N_FLOWS`, layers of four sizes, each
 with every seed of :data:`STOPPING_SEEDS`, run with the detector off for

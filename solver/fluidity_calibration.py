@@ -137,6 +137,16 @@ class StoppingObservation:
     mass_per_area: float = math.nan
 
 
+def _json_number(value):
+    """``value`` for strict JSON: a non-finite float (a missed run or fold) as None."""
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def _number_from_json(value):
+    """Inverse of :func:`_json_number`: None as NaN."""
+    return math.nan if value is None else value
+
+
 @dataclass(frozen=True, eq=False)
 class RunFit:
     """Model against one DEM run."""
@@ -153,13 +163,12 @@ class RunFit:
 
     def to_dict(self) -> dict[str, Any]:
         """The fields, non-finite numbers as None (strict JSON)."""
-        return {key: (None if isinstance(value, float) and not math.isfinite(value) else value)
-                for key, value in self.__dict__.items()}
+        return {key: _json_number(value) for key, value in self.__dict__.items()}
 
     @classmethod
     def from_dict(cls, data) -> "RunFit":
         """Inverse of :meth:`to_dict`."""
-        return cls(**{key: (math.nan if value is None else value) for key, value in data.items()})
+        return cls(**{key: _number_from_json(value) for key, value in data.items()})
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,8 +211,7 @@ class NonlocalCalibration:
                 "fitted_friction": list(self.fitted_friction),
                 "runs": [r.to_dict() for r in self.runs],
                 "stopping": [dict(zip(("theta_deg", "dem_height", "dem_half_width", "model_height"),
-                                      (*s[:3], s[3] if math.isfinite(s[3]) else None)))
-                             for s in self.stopping],
+                                      (*s[:3], _json_number(s[3])))) for s in self.stopping],
                 "rms": self.rms}
 
     @classmethod
@@ -221,7 +229,7 @@ class NonlocalCalibration:
         model = NonlocalRheology(fitted_local, NonlocalCoefficients.from_dict(dict(data["coefficients"])))
         runs = tuple(RunFit.from_dict(run) for run in data["runs"])
         stopping = tuple((s["theta_deg"], s["dem_height"], s["dem_half_width"],
-                          math.nan if s["model_height"] is None else s["model_height"]) for s in data["stopping"])
+                          _number_from_json(s["model_height"])) for s in data["stopping"])
         return cls(model, dict(data["errors"]), runs, stopping, float(data["rms"]), around, fitted)
 
     def format_table(self) -> str:

@@ -418,6 +418,24 @@ class NonlocalRheology:
             source = factor * source
         return source, d_g, d_mu
 
+    def fluidity_source_scale(self, mu, g, pressure) -> np.ndarray:
+        """The size of the terms that cancel in the reaction R of :meth:`fluidity_source`,
+        [1 + β_ξ I_g/(1 + I_g/I_ξ)] [|μ − μ_s| g + c(μ, p) g² + Δμ w(I_g/I_w) g] (broadcast
+        shape): R's round-off floor is about machine epsilon times this.
+
+        Parameters are those of :meth:`fluidity_source` (g >= 0)."""
+        mu = as_friction(mu)
+        g = np.abs(np.asarray(g, dtype=float))
+        p = self._positive_pressure(pressure)
+        root = np.sqrt(PARTICLE_DENSITY / p)
+        inertial = mu * root * g  # I_g
+        size = np.abs(mu - self._mu_s) * g + self.saturation(mu, p) * g * g
+        if self.has_weakening:
+            size = size + self.weakening(inertial) * g
+        if self._coefficients.cooperativity_decay > 0.0:
+            size = size * self._cooperativity_factor(inertial)[0]
+        return size
+
     def _cooperativity_factor(self, I):
         """1 + β_ξ I/(1 + I/I_ξ) of (F7) and its derivative in I, shape of ``I``."""
         c = self._coefficients

@@ -142,17 +142,15 @@ class FluidityDiscretisation:
         if self.dirichlet:
             g[self.discretisation.base_dof] = 0.0
         magnitude = abs(self.stiffness)
-        excess = mu - self.model.yield_friction
         extra = 0.0 if source_quadrature is None else asm(forms.source, basis, source=source_quadrature)
         change = 0.0
         # the density coupling converges linearly, slowly near the fold of a weakening model
         limit = MAX_FLUIDITY_ITERATIONS if pressure_update is None else MAX_DENSITY_ITERATIONS
         for iteration in range(limit + 1):
-            residual, dr, r = self.steady_residual(g, mu, pressure_quadrature)
+            residual, dr, _ = self.steady_residual(g, mu, pressure_quadrature)
             residual = residual - extra
             # the size of the terms that cancel in R: its round-off floor is ~ eps × this
-            gq = np.abs(np.asarray(basis.interpolate(g)))
-            terms = np.abs(r) + 2.0 * (abs(excess) + self.model.coefficients.weakening_friction) * gq
+            terms = self.model.fluidity_source_scale(mu, np.asarray(basis.interpolate(g)), pressure_quadrature)
             if source_quadrature is not None:
                 terms = terms + np.abs(source_quadrature)
             scale = (np.linalg.norm((magnitude @ np.abs(g))[free])

@@ -70,6 +70,25 @@ def test_fluidity_source_derivatives_with_decay_match_central_differences():
     np.testing.assert_allclose(dr_dmu, (plus - minus) / (2 * step * mu), rtol=1e-7)
 
 
+def test_fluidity_source_scale_bounds_the_reaction_and_carries_the_decay():
+    # the scale is the sum of the magnitudes of R's terms: |R| <= scale, equality where a
+    # single term is left (μ < μ_s and g → 0: R → (μ − μ_s) g), and F7 multiplies it
+    mu = np.array([0.30, 0.40, 0.47, 0.52])
+    g = np.array([1e-9, 0.3, 1.1, 2.5])
+    p = np.array([2.0, 8.0, 15.0, 40.0])
+    for model in (_model(), _model(weakening_friction=0.1, weakening_inertial_number=0.1),
+                  _model(AnisotropicRheology(), cooperativity_decay=25.0, cooperativity_saturation=0.3)):
+        r, _, _ = model.fluidity_source(mu, g, p)
+        scale = model.fluidity_source_scale(mu, g, p)
+        assert np.all(np.abs(r) <= scale * (1 + 1e-14))
+        assert abs(r[0]) == pytest.approx(scale[0], rel=1e-6)
+    plain = _model(weakening_friction=0.1, weakening_inertial_number=0.1)
+    decayed = _model(weakening_friction=0.1, weakening_inertial_number=0.1, cooperativity_decay=25.0)
+    I = mu * g * np.sqrt(RHO_P / p)
+    np.testing.assert_allclose(decayed.fluidity_source_scale(mu, g, p),
+                               (1 + 25.0 * I / (1 + I)) * plain.fluidity_source_scale(mu, g, p), rtol=1e-13)
+
+
 def test_decay_makes_the_start_of_flow_subcritical_and_the_fold_is_the_stopping_height():
     # the decay adds β_ξ (tan θ − μ_s) μ √(ρ_p/p) g² to the reaction: once that exceeds c g²,
     # small flows grow faster than they saturate and the branch folds back below h_start

@@ -18,7 +18,7 @@ from .density import PARTICLE_DENSITY
 from .problem import DEFAULT_REGULARISATION, ChuteProblem
 
 __all__ = ["ChuteDiscretisation", "NewtonResult", "mesh_nodes", "sampled_inertial_number",
-           "normal_stress_fields"]
+           "normal_stress_fields", "sampled_profile"]
 
 GRAVITY = 1.0  # g = 1 (units d = m = g = 1)
 #: Newton also stops when its correction is below this fraction of max |u| (round-off level).
@@ -65,6 +65,34 @@ def normal_stress_fields(rheology, I) -> dict:
     if hasattr(rheology, "normal_stress_differences"):
         fields["N1"], fields["N2"] = rheology.normal_stress_differences(I)
     return fields
+
+
+def sampled_profile(problem, rheology, z, velocity, shear_rate, inertial_number, volume_fraction,
+                    sigma_zz, pressure, shear_stress, *, theta_deg: float, status: str,
+                    basal_shear_stress: float, time, regularisation: float, **fields):
+    """A :class:`FlowProfile` from fields sampled at the DOFs (increasing z, shape (n,)).
+
+    The stress tensor is the rheology's at min(I, I_max) over the loaded points (σ_zz > 0)
+    with the solution's shear stress in its xz entries; ``fields`` are further FlowProfile
+    fields (e.g. ``fluidity``).
+    """
+    from .profile import FlowProfile
+
+    loaded = sigma_zz > 0.0
+    model_I = np.minimum(inertial_number, _max_inertial_number(rheology))
+    stress = np.zeros((z.size, 3, 3))
+    stress[loaded] = rheology.stress(model_I[loaded], sigma_zz[loaded])
+    stress[:, 0, 2] = stress[:, 2, 0] = -shear_stress
+    return FlowProfile(
+        z=z, u=velocity, shear_rate=shear_rate, inertial_number=inertial_number,
+        volume_fraction=volume_fraction, density=PARTICLE_DENSITY * volume_fraction,
+        pressure=pressure, sigma_zz=sigma_zz, sigma_xz=-shear_stress,
+        theta_deg=float(theta_deg), height=problem.height, rheology=rheology,
+        status=status, basal_shear_stress=basal_shear_stress,
+        element_order=problem.element_order, time=time, regularisation=regularisation,
+        stress=stress, sigma_xx=stress[:, 0, 0], sigma_yy=stress[:, 1, 1],
+        **normal_stress_fields(rheology, model_I), **fields,
+    )
 
 
 @dataclass(frozen=True)
@@ -416,39 +444,25 @@ class ChuteDiscretisation:
         volume_fraction_dofs : ndarray, optional
             ν at the DOFs; default the closure at the sampled I.
         """
-        from .profile import FlowProfile
-
         rheology = self.rheology
         theta = math.radians(theta_deg)
         z = self.z_output
         velocity = self.sorted(u)
         sigma = self.sorted(sigma_dofs)
         shear_rate = self.sorted(self.shear_rate_dofs(u))
-        loaded, pressure, I = sampled_inertial_number(rheology, sigma, shear_rate)
-        I_model = np.minimum(I, self.max_inertial_number)
+        _, pressure, I = sampled_inertial_number(rheology, sigma, shear_rate)
+        # the shear stress of the solution (regularised; static when arrested, not μ(0))
         if status == "arrested":
             I[:] = 0.0
-            I_model = I
             shear_stress = math.tan(theta) * sigma
         else:
-            mu = rheology.friction(I_model)
+            mu = rheology.friction(np.minimum(I, self.max_inertial_number))
             shear_stress = mu * sigma * shear_rate / np.sqrt(shear_rate**2 + self.epsilon**2)
         if volume_fraction_dofs is None:
             volume_fraction = self.problem.density(I)
         else:
             volume_fraction = self.sorted(volume_fraction_dofs)
-        stress = np.zeros((z.size, 3, 3))
-        stress[loaded] = rheology.stress(I_model[loaded], sigma[loaded])
-        # the shear stress of the solution (regularised; static when arrested, not μ(0))
-        stress[:, 0, 2] = stress[:, 2, 0] = -shear_stress
-        optional = normal_stress_fields(rheology, I_model)
-        return FlowProfile(
-            z=z, u=velocity, shear_rate=shear_rate, inertial_number=I,
-            volume_fraction=volume_fraction, density=PARTICLE_DENSITY * volume_fraction,
-            pressure=pressure, sigma_zz=sigma, sigma_xz=-shear_stress,
-            theta_deg=float(theta_deg), height=self.problem.height, rheology=rheology,
-            status=status, basal_shear_stress=basal_shear_stress,
-            element_order=self.problem.element_order, time=time,
-            regularisation=self.epsilon, stress=stress,
-            sigma_xx=stress[:, 0, 0], sigma_yy=stress[:, 1, 1], **optional,
-        )
+        return sampled_profile(self.problem, rheology, z, velocity, shear_rate, I, volume_fraction,
+                               sigma, pressure, shear_stress, theta_deg=theta_deg, status=status,
+                               basal_shear_stress=basal_shear_stress, time=time,
+                               regularisation=self.epsilon)

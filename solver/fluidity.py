@@ -35,7 +35,7 @@ from rheology.fluidity import NonlocalRheology
 
 from . import forms
 from .density import PARTICLE_DENSITY
-from .discretisation import GRAVITY, ChuteDiscretisation, normal_stress_fields, sampled_inertial_number
+from .discretisation import GRAVITY, ChuteDiscretisation, sampled_inertial_number, sampled_profile
 from .problem import ChuteProblem
 
 __all__ = ["FluidityDiscretisation", "FluidityCollapse", "solve_steady_nonlocal", "MAX_DENSITY_INERTIAL_NUMBER"]
@@ -313,8 +313,6 @@ def nonlocal_profile(discretisation: ChuteDiscretisation, u, g, sigma_dofs, thet
     I = μ g d √(ρ_p/p) (capped at its I_max); at the free surface (p = 0) I is the value of the
     point below.
     """
-    from .profile import FlowProfile
-
     problem = discretisation.problem
     model = problem.rheology
     z = discretisation.z_output
@@ -329,25 +327,13 @@ def nonlocal_profile(discretisation: ChuteDiscretisation, u, g, sigma_dofs, thet
         shear_rate = mu * fluidity
     else:
         shear_rate = discretisation.sorted(shear_rate_dofs)
-    loaded, pressure, I = sampled_inertial_number(model, sigma, shear_rate)
-    I_model = np.minimum(I, model.max_inertial_number)
-    shear_stress = mu * sigma
+    _, pressure, I = sampled_inertial_number(model, sigma, shear_rate)
     if volume_fraction_dofs is None:
         volume_fraction = problem.density(_density_inertial_number(model, I))
     else:
         volume_fraction = discretisation.sorted(volume_fraction_dofs)
-    stress = np.zeros((z.size, 3, 3))
-    stress[loaded] = model.stress(I_model[loaded], sigma[loaded])
-    stress[:, 0, 2] = stress[:, 2, 0] = -shear_stress
-    optional = normal_stress_fields(model, I_model)
-    return FlowProfile(
-        z=z, u=velocity, shear_rate=shear_rate, inertial_number=I,
-        volume_fraction=volume_fraction, density=PARTICLE_DENSITY * volume_fraction,
-        pressure=pressure, sigma_zz=sigma, sigma_xz=-shear_stress,
-        theta_deg=float(theta_deg), height=problem.height, rheology=model,
-        status=status, basal_shear_stress=basal_shear_stress,
-        element_order=problem.element_order, time=time,
-        regularisation=math.nan if time is None else discretisation.epsilon,  # steady: none
-        stress=stress,
-        sigma_xx=stress[:, 0, 0], sigma_yy=stress[:, 1, 1], fluidity=fluidity, **optional,
-    )
+    return sampled_profile(problem, model, z, velocity, shear_rate, I, volume_fraction, sigma, pressure,
+                           mu * sigma, theta_deg=theta_deg, status=status,
+                           basal_shear_stress=basal_shear_stress, time=time,
+                           regularisation=math.nan if time is None else discretisation.epsilon,  # steady: none
+                           fluidity=fluidity)

@@ -5,13 +5,19 @@ table: the inertial number of each shipped reference run (coarse-grained at w = 
 heights above the base and below the surface z_s, divided by the local model's uniform
 I(tan θ) (the anisotropic model calibrated on the same runs), and the friction −σ_xz/σ_zz there.
 
-    python benchmarks/fluidity_boundary_layers.py [FILES...]
+With ``--nonlocal`` each run's row is followed by the same ratios of the calibrated non-local
+model's steady flow holding the run's mass (``chute compare``'s "non-local (calibrated)": the
+stored fit for the shipped dataset, else fitted to the files first, minutes), its heights
+measured from its own surface h, divided by the same I_loc.
+
+    python benchmarks/fluidity_boundary_layers.py [FILES...] [--nonlocal]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 
 import numpy as np
 
@@ -26,6 +32,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="*", help="profiles files (default: the shipped reference dataset)")
     parser.add_argument("--width", type=float, default=1.0)
+    parser.add_argument("--nonlocal", action="store_true", dest="with_nonlocal",
+                        help="also the calibrated non-local model's ratios, one row below each run's")
     args = parser.parse_args(argv)
     if args.files:
         files = args.files
@@ -35,6 +43,7 @@ def main(argv=None) -> int:
         files = reference_files()
     profiles = [Profiles.read(f) for f in files]
     local = AnisotropicRheology(calibrate(profiles, width=args.width).anisotropic)
+    models = _nonlocal_profiles(files, args.width) if args.with_nonlocal else {}
     head = " ".join(f"z={z:g}" for z in HEIGHTS_ABOVE_BASE) + " | " + \
         " ".join(f"zs-{d:g}" for d in DEPTHS_BELOW_SURFACE)
     print(f"{'run':28s} {'z_s':>5s} {'I_loc':>6s}  I/I_loc at {head}   (mu = -sxz/szz: min-max)")
@@ -54,7 +63,33 @@ def main(argv=None) -> int:
               + " ".join(f"{r:5.2f}" for r in ratios[:len(HEIGHTS_ABOVE_BASE)]) + " | "
               + " ".join(f"{r:5.2f}" for r in ratios[len(HEIGHTS_ABOVE_BASE):])
               + f"   ({mu[inside].min():.3f}-{mu[inside].max():.3f})")
+        model = models.get(os.path.basename(str(path)))
+        if model is not None:
+            heights = list(HEIGHTS_ABOVE_BASE) + [model.height - d for d in DEPTHS_BELOW_SURFACE]
+            ratios = [float(np.interp(h, model.z, model.inertial_number)) / I_loc for h in heights]
+            print(f"{'  non-local (calibrated)':28s} {model.height:5.1f} {'':6s}  "
+                  + " ".join(f"{r:5.2f}" for r in ratios[:len(HEIGHTS_ABOVE_BASE)]) + " | "
+                  + " ".join(f"{r:5.2f}" for r in ratios[len(HEIGHTS_ABOVE_BASE):]))
     return 0
+
+
+def _nonlocal_profiles(files, width: float) -> dict:
+    """{file name: FlowProfile} of the calibrated non-local model, as in ``chute compare``."""
+    from solver.commands import stopping_observations, stored_nonlocal_fits
+    from solver.compare import MODELS, compare
+
+    shipped = [str(f) for f in files] == [str(f) for f in _shipped_files()]
+    comparison = compare([str(f) for f in files], width=width, coefficients="calibrated", models=MODELS[:1],
+                         stopping=stopping_observations() if shipped else (),
+                         stored_fits=stored_nonlocal_fits() if shipped else {})
+    return {item.dem.label: item.models[0].profile for item in comparison.inclinations
+            if item.models[0].profile is not None}
+
+
+def _shipped_files():
+    from dem_reference.reference import reference_files
+
+    return reference_files()
 
 
 if __name__ == "__main__":

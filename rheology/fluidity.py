@@ -28,7 +28,8 @@ S = 0 (no saturation: the homogeneous flow accelerates, as the local model's doe
 A → 0, (F1) relaxes to g = g_loc above μ_s and to g = 0 below it: the local model.
 
 So ``NonlocalRheology(AnisotropicRheology())`` combines the non-collinear, anisotropic normal
-stresses of Eqs 40–44 with a non-local shear rate: in a flow the shear stress is τ = μ p with
+stresses of Eqs 40–44 with a non-local shear rate: in a flow the shear stress is τ = μ σ_zz
+(μ = −σ_xz/σ_zz, the local models' friction; p = ``pressure(σ_zz)`` enters I and c) with
 μ from the momentum balance and γ̇ = μ g from (F1), and the normal-stress ratios (K, K_y, Δφ,
 Λ12, s_D*) are those of the local model at the flow's actual inertial number. Without the
 weakening below (F6), in homogeneous steady simple shear (no gradients) the model *is* its

@@ -1,12 +1,13 @@
 """Transient chute flow with the non-local fluidity: backward Euler, monolithic Newton on (u, g).
 
-Per step (module ``solver.fluidity`` for the model), with τ = p γ̇/(g + ε) and μ = γ̇/(g + ε):
+Per step (module ``solver.fluidity`` for the model), with τ = σ_zz γ̇/(g + ε) and μ = γ̇/(g + ε)
+(the friction −σ_xz/σ_zz of the local models; p = ``pressure(σ_zz)`` enters I and c(μ, p)):
 
     ∫ ρ (u − uⁿ)/Δt v + ∫ τ v' − ∫ ρ g sin θ v [+ k u(0) v(0)] = 0,
     ∫ t₀ (g − gⁿ)/Δt w + ∫ A² d² g' w' + (A² d²/ℓ_b) g(0) w(0) − ∫ [(μ − μ_s) g − c(μ, p) g²] w = 0.
 
 ε (``ChuteProblem.regularisation``) keeps τ finite where g = 0: such a layer creeps at
-γ̇ = μ ε, and its friction μ = τ/p is still the one the momentum balance sets, so the fluidity
+γ̇ = μ ε, and its friction μ = τ/σ_zz is still the one the momentum balance sets, so the fluidity
 equation sees the stress of a static layer. The Jacobian of both residuals in (u, g) is
 assembled in blocks and solved by sparse LU; a backtracking line search on the scaled residual
 keeps g ≥ 0. As in the local solver the density is lagged by one step.
@@ -91,6 +92,9 @@ class _CoupledStep:
         self.basis = basis
 
     def set_level(self, sigma_q, load, density_q, dt, u_old, g_old):
+        # the friction is μ = −σ_xz/σ_zz (the local models' and the steady solver's), so the
+        # shear stress is μ σ_zz; p = pressure(σ_zz) enters the inertial number and F1 only
+        self.normal_stress = np.asarray(sigma_q, dtype=float)
         self.pressure = np.asarray(self.model.pressure(sigma_q), dtype=float)
         self.load = load
         self.inertia = self.d.inertia_matrix(density_q, dt)
@@ -108,7 +112,7 @@ class _CoupledStep:
     def residual(self, u, g):
         gamma, gq, denominator, mu = self._fields(u, g)
         p = self.pressure
-        tau = p * mu
+        tau = self.normal_stress * mu
         r_u = (self.inertia @ (u - self.u_old) + asm(forms.internal_force, self.basis, shear_stress=tau)
                - self.load)
         if self.slip is not None:
@@ -124,10 +128,11 @@ class _CoupledStep:
         _, dr_dg, dr_dmu = self.model.fluidity_source(np.abs(mu), gq, p)
         dr_dmu = dr_dmu * np.sign(mu)  # d reaction / d μ (signed μ)
         basis = self.basis
-        uu = self.inertia + asm(forms.weighted_laplace, basis, weight=p / denominator)
+        sigma = self.normal_stress
+        uu = self.inertia + asm(forms.weighted_laplace, basis, weight=sigma / denominator)
         if self.slip is not None:
             uu = uu + self.slip
-        ug = asm(forms.value_gradient, basis, weight=-p * gamma / denominator ** 2)
+        ug = asm(forms.value_gradient, basis, weight=-sigma * gamma / denominator ** 2)
         gu = asm(forms.gradient_value, basis, weight=-dr_dmu / denominator)
         gg = (self.fluidity_inertia + self.f.stiffness
               - asm(forms.weighted_mass, basis, weight=dr_dg - dr_dmu * mu / denominator))

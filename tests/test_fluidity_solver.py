@@ -154,3 +154,23 @@ def test_flowing_layer_brought_below_its_stopping_height_stops():
     weight = RHO_P * 0.58 * h * math.sin(math.radians(22))
     rate = np.diff(momentum) / np.diff(run.times)
     np.testing.assert_allclose(rate, weight - run.basal_shear_stress[1:], atol=1e-8 * weight)
+
+
+@pytest.mark.parametrize("decay", [0.0, 30.0], ids=["F1", "F7"])
+@pytest.mark.parametrize("local", LOCALS, ids=IDS)
+def test_a_steady_flow_is_a_steady_state_of_the_transient(local, decay):
+    # Both solvers take the friction as μ = −σ_xz/σ_zz (tan θ in steady flow) and p = σ_zz/β_p
+    # only in I and F1, so started from the steady solution the transient stays there, up to
+    # the difference of the two discretisations (the transient's μ = γ̇/(g + ε) on the
+    # quadrature points against the steady u' = μ g), < 1e-5 in the flow rate at 40 P2
+    # elements; a shear stress μ p instead of μ σ_zz runs the anisotropic layer at β_p tan θ,
+    # ~45 % faster here.
+    model = NonlocalRheology(local, NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0,
+                                                         cooperativity_decay=decay))
+    problem = ChuteProblem(26.0, 2.0 * model.starting_height(26.0), model, n_elements=40)
+    steady = solve_steady(problem)
+    assert steady.status == "flowing"
+    run = solve_transient(problem, t_end=200.0, dt=5.0, initial=steady)
+    assert run.flow_rate[-1] == pytest.approx(steady.flow_rate, rel=1e-4)
+    weight = steady.basal_shear_stress
+    assert run.basal_shear_stress[-1] == pytest.approx(weight, rel=1e-6)

@@ -121,8 +121,9 @@ def test_manufactured_solution_converges_at_the_optimal_order(ell, decay):
     assert l2_order == pytest.approx(3.0, abs=0.2) and h1_order == pytest.approx(2.0, abs=0.15)
 
 
-def test_layer_at_rest_stays_at_rest_below_the_stopping_height_and_starts_above():
-    model = NonlocalRheology(MuIRheology(), NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0))
+@pytest.mark.parametrize("local", LOCALS, ids=IDS)
+def test_layer_at_rest_stays_at_rest_below_the_stopping_height_and_starts_above(local):
+    model = NonlocalRheology(local, NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0))
     h_stop = model.stopping_height(26.0)
     rest_problem = ChuteProblem(26, 0.9 * h_stop, model, n_elements=40)
     seed = solve_transient(rest_problem, t_end=1.0, dt=1.0).final.fluidity
@@ -138,8 +139,9 @@ def test_layer_at_rest_stays_at_rest_below_the_stopping_height_and_starts_above(
     assert np.all(np.diff(start.flow_rate) >= -1e-12 * start.flow_rate[-1])  # monotone start-up
 
 
-def test_flowing_layer_brought_below_its_stopping_height_stops():
-    model = NonlocalRheology(MuIRheology(), NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0))
+@pytest.mark.parametrize("local", LOCALS, ids=IDS)
+def test_flowing_layer_brought_below_its_stopping_height_stops(local):
+    model = NonlocalRheology(local, NonlocalCoefficients(nonlocal_amplitude=0.8, base_fluidity_length=1.0))
     h = 0.5 * (model.stopping_height(22.0) + model.stopping_height(25.0))  # flows at 25°, not at 22°
     assert model.stopping_height(25.0) < h < model.stopping_height(22.0)
     flowing = solve_steady(ChuteProblem(25, h, model, n_elements=40))

@@ -43,7 +43,7 @@ def main(argv=None) -> int:
         files = reference_files()
     profiles = [Profiles.read(f) for f in files]
     local = AnisotropicRheology(calibrate(profiles, width=args.width).anisotropic)
-    models = _nonlocal_profiles(files, args.width) if args.with_nonlocal else {}
+    models = _nonlocal_profiles(files, args.width, shipped=not args.files) if args.with_nonlocal else {}
     head = " ".join(f"z={z:g}" for z in HEIGHTS_ABOVE_BASE) + " | " + \
         " ".join(f"zs-{d:g}" for d in DEPTHS_BELOW_SURFACE)
     print(f"{'run':28s} {'z_s':>5s} {'I_loc':>6s}  I/I_loc at {head}   (mu = -sxz/szz: min-max)")
@@ -56,40 +56,34 @@ def main(argv=None) -> int:
         mu = -stress[:, 0, 2] / stress[:, 2, 2]
         theta = float(p.provenance["theta_deg"])
         I_loc = float(local.inertial_number(math.tan(math.radians(theta))))
-        heights = list(HEIGHTS_ABOVE_BASE) + [z_s - d for d in DEPTHS_BELOW_SURFACE]
-        ratios = [float(np.interp(h, z, I)) / I_loc for h in heights]
         inside = (z > 1.0) & (z < z_s - 1.0)
-        print(f"{str(getattr(path, 'name', path)):28s} {z_s:5.1f} {I_loc:6.3f}  "
-              + " ".join(f"{r:5.2f}" for r in ratios[:len(HEIGHTS_ABOVE_BASE)]) + " | "
-              + " ".join(f"{r:5.2f}" for r in ratios[len(HEIGHTS_ABOVE_BASE):])
-              + f"   ({mu[inside].min():.3f}-{mu[inside].max():.3f})")
+        print(f"{str(getattr(path, 'name', path)):28s} {z_s:5.1f} {I_loc:6.3f}  {_ratios(z, I, z_s, I_loc)}"
+              f"   ({mu[inside].min():.3f}-{mu[inside].max():.3f})")
         model = models.get(os.path.basename(str(path)))
         if model is not None:
-            heights = list(HEIGHTS_ABOVE_BASE) + [model.height - d for d in DEPTHS_BELOW_SURFACE]
-            ratios = [float(np.interp(h, model.z, model.inertial_number)) / I_loc for h in heights]
             print(f"{'  non-local (calibrated)':28s} {model.height:5.1f} {'':6s}  "
-                  + " ".join(f"{r:5.2f}" for r in ratios[:len(HEIGHTS_ABOVE_BASE)]) + " | "
-                  + " ".join(f"{r:5.2f}" for r in ratios[len(HEIGHTS_ABOVE_BASE):]))
+                  + _ratios(model.z, model.inertial_number, model.height, I_loc))
     return 0
 
 
-def _nonlocal_profiles(files, width: float) -> dict:
-    """{file name: FlowProfile} of the calibrated non-local model, as in ``chute compare``."""
+def _ratios(z, I, surface: float, I_loc: float) -> str:
+    """I/I_loc at the heights above the base | below ``surface``, formatted."""
+    above = [float(np.interp(h, z, I)) / I_loc for h in HEIGHTS_ABOVE_BASE]
+    below = [float(np.interp(surface - d, z, I)) / I_loc for d in DEPTHS_BELOW_SURFACE]
+    return " ".join(f"{r:5.2f}" for r in above) + " | " + " ".join(f"{r:5.2f}" for r in below)
+
+
+def _nonlocal_profiles(files, width: float, shipped: bool) -> dict:
+    """{file name: FlowProfile} of the calibrated non-local model, as in ``chute compare``
+    (``shipped``: the shipped dataset, with its stopping heights and stored fit)."""
     from solver.commands import stopping_observations, stored_nonlocal_fits
     from solver.compare import MODELS, compare
 
-    shipped = [str(f) for f in files] == [str(f) for f in _shipped_files()]
     comparison = compare([str(f) for f in files], width=width, coefficients="calibrated", models=MODELS[:1],
                          stopping=stopping_observations() if shipped else (),
                          stored_fits=stored_nonlocal_fits() if shipped else {})
     return {item.dem.label: item.models[0].profile for item in comparison.inclinations
             if item.models[0].profile is not None}
-
-
-def _shipped_files():
-    from dem_reference.reference import reference_files
-
-    return reference_files()
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 The boundary conditions of the non-local fluidity (``rheology.fluidity``) are chosen from this
 table: the inertial number of each shipped reference run (coarse-grained at w = 1) at fixed
 heights above the base and below the surface z_s, divided by the local model's uniform
-I(tan θ) (the anisotropic model calibrated on the same runs), and the friction −σ_xz/σ_zz there.
+I(tan θ) (the anisotropic model calibrated on the same runs), the friction −σ_xz/σ_zz there,
+and the velocity at the base z = 0 as a slip length u(0)/γ̇(0) and as a fraction of u(z_s).
 
 With ``--nonlocal`` each run's row is followed by the same ratios of the calibrated non-local
 model's steady flow holding the run's mass (``chute compare``'s "non-local (calibrated)": the
@@ -46,7 +47,8 @@ def main(argv=None) -> int:
     models = _nonlocal_profiles(files, args.width, shipped=not args.files) if args.with_nonlocal else {}
     head = " ".join(f"z={z:g}" for z in HEIGHTS_ABOVE_BASE) + " | " + \
         " ".join(f"zs-{d:g}" for d in DEPTHS_BELOW_SURFACE)
-    print(f"{'run':28s} {'z_s':>5s} {'I_loc':>6s}  I/I_loc at {head}   (mu = -sxz/szz: min-max)")
+    print(f"{'run':28s} {'z_s':>5s} {'I_loc':>6s}  I/I_loc at {head}   (mu = -sxz/szz: min-max)"
+          "   u(0)/shear rate(0)   u(0)/u(z_s)")
     for path, p in zip(files, profiles):
         s = p.width(args.width)
         points = profile_points(s)
@@ -57,8 +59,12 @@ def main(argv=None) -> int:
         theta = float(p.provenance["theta_deg"])
         I_loc = float(local.inertial_number(math.tan(math.radians(theta))))
         inside = (z > 1.0) & (z < z_s - 1.0)
+        u = np.asarray(s["velocity"])[:, 0]
+        u_base = float(np.interp(0.0, z, u))
+        slip_length = u_base / float(np.interp(0.0, z, points["shear_rate"]))
         print(f"{str(getattr(path, 'name', path)):28s} {z_s:5.1f} {I_loc:6.3f}  {_ratios(z, I, z_s, I_loc)}"
-              f"   ({mu[inside].min():.3f}-{mu[inside].max():.3f})")
+              f"   ({mu[inside].min():.3f}-{mu[inside].max():.3f})"
+              f"   {slip_length:5.2f} d   {u_base / float(np.interp(z_s, z, u)):6.4f}")
         model = models.get(os.path.basename(str(path)))
         if model is not None:
             print(f"{'  non-local (calibrated)':28s} {model.height:5.1f} {'':6s}  "

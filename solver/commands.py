@@ -209,7 +209,26 @@ def _register_compare(subparsers) -> None:
                              "mu_xi (its cooperativity length is A d/sqrt(|mu - mu_s| + beta_xi (|mu - mu_s| "
                              "+ mu_xi) I/(1 + I/I_xi)) in a flow); "
                              "default: when there are stopping heights")
+    _add_summary_weight_arguments(parser)
     parser.set_defaults(handler=run_compare)
+
+
+def _add_summary_weight_arguments(parser) -> None:
+    from .fluidity_calibration import FLOW_RATE_WEIGHT, SURFACE_VELOCITY_WEIGHT
+
+    parser.add_argument("--surface-velocity-weight", type=float, default=SURFACE_VELOCITY_WEIGHT, metavar="W",
+                        help="weight of each run's relative surface-velocity error in the non-local fit, "
+                             "beside its velocity profile's relative L2 error (default %(default)g)")
+    parser.add_argument("--flow-rate-weight", type=float, default=FLOW_RATE_WEIGHT, metavar="W",
+                        help="weight of each run's relative flow-rate error in the non-local fit "
+                             "(default %(default)g)")
+
+
+def _check_summary_weights(args) -> None:
+    for name in ("surface_velocity_weight", "flow_rate_weight"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value:g}")
 
 
 def stopping_observations(path=None):
@@ -246,8 +265,10 @@ def stored_nonlocal_fits() -> dict:
 def run_compare(args: argparse.Namespace) -> int:
     """Handler of ``chute compare``."""
     from .compare import compare, write_report
+    from .fluidity_calibration import FLOW_RATE_WEIGHT, SURFACE_VELOCITY_WEIGHT
 
     files = [str(check_input_file(path, "profiles file")) for path in args.profiles]
+    _check_summary_weights(args)
     check_output_directory(args.output, "--output")
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     if not files:
@@ -270,7 +291,9 @@ def run_compare(args: argparse.Namespace) -> int:
     comparison = compare(files, width=args.width, coefficients=args.coefficients,
                          n_elements=args.elements, stopping=stopping, stored_fits=stored,
                          before_nonlocal_fit=before_nonlocal_fit, weakening=args.weakening,
-                         cooperativity_decay=args.cooperativity_decay)
+                         cooperativity_decay=args.cooperativity_decay,
+                         surface_velocity_weight=args.surface_velocity_weight,
+                         flow_rate_weight=args.flow_rate_weight)
     if comparison.calibration is not None:
         print(comparison.calibration.format_table())
         print()
@@ -280,6 +303,9 @@ def run_compare(args: argparse.Namespace) -> int:
         options.append("--weakening" if args.weakening else "--no-weakening")
     if args.cooperativity_decay is not None:
         options.append("--cooperativity-decay" if args.cooperativity_decay else "--no-cooperativity-decay")
+    for name, default in (("surface_velocity_weight", SURFACE_VELOCITY_WEIGHT), ("flow_rate_weight", FLOW_RATE_WEIGHT)):
+        if getattr(args, name) != default:
+            options += [f"--{name.replace('_', '-')}", f"{getattr(args, name):g}"]
     if args.width != 1.0:
         options += ["--width", f"{args.width:g}"]
     written = write_report(comparison, args.output,
@@ -342,6 +368,7 @@ def _register_calibrate(subparsers) -> None:
                              "cooperativity length is A d/sqrt(|mu - mu_s| + beta_xi (|mu - mu_s| + mu_xi) "
                              "I/(1 + I/I_xi)) in a flow); "
                              "default: when stopping heights are fitted (--stopping, --stopping-weight > 0)")
+    _add_summary_weight_arguments(parser)
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.set_defaults(handler=run_calibrate)
 
@@ -359,6 +386,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                                        cooperativity_decay_by_default, fit_key, weakening_by_default)
 
     paths = [str(check_input_file(path, "profiles file")) for path in args.profiles]
+    _check_summary_weights(args)
     check_output_directory(args.output, "--output")
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     selection = BulkSelection(base_margin=args.base_margin, surface_margin=args.surface_margin,
@@ -379,12 +407,14 @@ def run_calibrate(args: argparse.Namespace) -> int:
         weakening = weakening_by_default(stopping, weight) if args.weakening is None else args.weakening
         decay = (cooperativity_decay_by_default(stopping, weight) if args.cooperativity_decay is None
                  else args.cooperativity_decay)
+        weights = {"surface_velocity_weight": args.surface_velocity_weight,
+                   "flow_rate_weight": args.flow_rate_weight}
         fit = calibrate_nonlocal(observations, local, closure, stopping, stopping_weight=weight,
                                  fit_friction=fit_friction, fit_weakening=weakening,
-                                 fit_cooperativity_decay=decay)
+                                 fit_cooperativity_decay=decay, **weights)
         print(fit.format_table())
         payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, weight, fit_friction,
-                                              weakening, decay),
+                                              weakening, decay, **weights),
                                **fit.to_dict()}
     os.makedirs(args.output, exist_ok=True)
     path = os.path.join(args.output, "calibration.json")

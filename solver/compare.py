@@ -58,7 +58,9 @@ from rheology.profiles import Profiles
 from .arrest import stopping_height_or_nan
 from .density import ConstantVolumeFraction, LinearVolumeFraction
 from .fluidity_calibration import (
+    FLOW_RATE_WEIGHT,
     PAPER_STOPPING_LAW,
+    SURFACE_VELOCITY_WEIGHT,
     FlowObservation,
     NonlocalCalibration,
     StoppingObservation,
@@ -172,10 +174,16 @@ class ModelFits:
         Also fit the friction weakening (F6 of ``rheology.fluidity``).
     fit_cooperativity_decay : bool
         Also fit the cooperativity decay (F7 of ``rheology.fluidity``).
+    surface_velocity_weight, flow_rate_weight : float
+        Weights of the runs' surface-velocity and flow-rate errors in the fit
+        (:func:`solver.fluidity_calibration.calibrate_nonlocal`).
     """
 
     def __init__(self, observations, closure, stopping=(), stored=None, before_fit=None, fit_friction=True,
-                 fit_weakening=False, fit_cooperativity_decay=False):
+                 fit_weakening=False, fit_cooperativity_decay=False,
+                 surface_velocity_weight=SURFACE_VELOCITY_WEIGHT, flow_rate_weight=FLOW_RATE_WEIGHT):
+        self.summary_weights = {"surface_velocity_weight": float(surface_velocity_weight),
+                                "flow_rate_weight": float(flow_rate_weight)}
         self.before_fit = before_fit
         self.fit_friction = bool(fit_friction)
         self.fit_weakening = bool(fit_weakening)
@@ -192,7 +200,8 @@ class ModelFits:
         (:func:`solver.fluidity_calibration.calibrate_nonlocal`), or the stored fit of exactly
         this problem (``stored``: {fit_key: to_dict()})."""
         key = fit_key(self.observations, local, self.closure, self.stopping, fit_friction=self.fit_friction,
-                      fit_weakening=self.fit_weakening, fit_cooperativity_decay=self.fit_cooperativity_decay)
+                      fit_weakening=self.fit_weakening, fit_cooperativity_decay=self.fit_cooperativity_decay,
+                      **self.summary_weights)
         if key not in self.nonlocal_fits:
             if key in self.stored:
                 self.nonlocal_fits[key] = NonlocalCalibration.from_dict(self.stored[key], local)
@@ -202,7 +211,8 @@ class ModelFits:
                 self.nonlocal_fits[key] = calibrate_nonlocal(self.observations, local, self.closure,
                                                              self.stopping, fit_friction=self.fit_friction,
                                                              fit_weakening=self.fit_weakening,
-                                                             fit_cooperativity_decay=self.fit_cooperativity_decay)
+                                                             fit_cooperativity_decay=self.fit_cooperativity_decay,
+                                                             **self.summary_weights)
         return self.nonlocal_fits[key].model
 
 
@@ -639,7 +649,9 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
             models: Sequence[ContinuumModel] = MODELS,
             stopping: Sequence[StoppingObservation] = (), stored_fits=None,
             before_nonlocal_fit=None, weakening: bool | None = None,
-            cooperativity_decay: bool | None = None) -> Comparison:
+            cooperativity_decay: bool | None = None,
+            surface_velocity_weight: float = SURFACE_VELOCITY_WEIGHT,
+            flow_rate_weight: float = FLOW_RATE_WEIGHT) -> Comparison:
     """Compare each DEM profile with the steady continuum predictions of ``models``.
 
     Parameters
@@ -676,6 +688,9 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
         Fit the calibrated non-local model's cooperativity decay too (F7 of
         ``rheology.fluidity``); default: when ``stopping`` heights are given
         (:func:`solver.fluidity_calibration.cooperativity_decay_by_default`).
+    surface_velocity_weight, flow_rate_weight : float
+        Weights of the runs' relative surface-velocity and flow-rate errors in the non-local
+        fit beside their profiles (:func:`solver.fluidity_calibration.calibrate_nonlocal`).
 
     Returns
     -------
@@ -703,7 +718,8 @@ def compare(sources: Iterable[Profiles | str | os.PathLike], width: float = 1.0,
                          closure, stopping, stored_fits, before_nonlocal_fit,
                          fit_weakening=weakening_by_default(stopping) if weakening is None else weakening,
                          fit_cooperativity_decay=(cooperativity_decay_by_default(stopping)
-                                                  if cooperativity_decay is None else cooperativity_decay))
+                                                  if cooperativity_decay is None else cooperativity_decay),
+                         surface_velocity_weight=surface_velocity_weight, flow_rate_weight=flow_rate_weight)
     variants = []
     for source in source_names:
         for model in models:

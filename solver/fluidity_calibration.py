@@ -8,6 +8,8 @@ coefficients are then fitted by least squares (``scipy.optimize.least_squares``)
 - the velocity profile of every steady run: residuals (u_model(z_j) − u_DEM(z_j))/(u_rms √n) at
   the DEM grid points 0 ≤ z_j ≤ min(z_s, h), so that each run contributes its relative L2 error
   ‖u_model − u_DEM‖/‖u_DEM‖ squared, whatever its resolution;
+- optionally (``surface_velocity_weight``, ``flow_rate_weight``) the relative errors of every
+  run's surface velocity and flow rate, weighted, one residual each;
 - the stopping heights: residuals h_stop,model(θ)/h_stop,DEM(θ) − 1, one per inclination
   (``solver.stopping_height``: F5 of ``rheology.fluidity``, or with the friction weakening F6
   the fold of the flowing branch, against the DEM brackets of ``dem_reference.stopping``).
@@ -48,6 +50,7 @@ from .problem import ChuteProblem
 __all__ = ["FlowObservation", "StoppingObservation", "RunFit", "NonlocalCalibration",
            "calibrate_nonlocal", "predict_observation", "synthetic_observation", "StoppingLaw",
            "PAPER_STOPPING_LAW", "fit_stopping_law", "fit_key", "weakening_by_default",
+           "SURFACE_VELOCITY_WEIGHT", "FLOW_RATE_WEIGHT",
            "cooperativity_decay_by_default"]
 
 #: Fitted coefficients and their bounds.
@@ -72,6 +75,10 @@ FRICTION_BOUNDS = ((1.0, 0.5, 1e-3), (45.0, 44.0, 10.0))
 CALIBRATION_ELEMENTS = 60
 #: Default weight of a stopping-height residual (one run's profile residual has weight 1).
 STOPPING_WEIGHT = 1.0
+#: Default weights of a run's relative surface-velocity and flow-rate errors as residuals beside
+#: its profile (whose residuals sum to its relative L2 error squared): 0 leaves them out.
+SURFACE_VELOCITY_WEIGHT = 0.0
+FLOW_RATE_WEIGHT = 0.0
 #: Relative stopping-height residual of a trial model without a finite h_stop (or whose h_stop
 #: is more than this much too large): a finite penalty keeps the least-squares cost finite.
 MISSED_STOPPING_HEIGHT = 10.0
@@ -366,6 +373,8 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
                        fit_weakening: bool = False,
                        fit_cooperativity_decay: bool = False,
                        stopping_weight: float = STOPPING_WEIGHT,
+                       surface_velocity_weight: float = SURFACE_VELOCITY_WEIGHT,
+                       flow_rate_weight: float = FLOW_RATE_WEIGHT,
                        n_elements: int = CALIBRATION_ELEMENTS) -> NonlocalCalibration:
     """Fit A (and ℓ_b unless fixed; and the local friction law if ``fit_friction``) to the runs
     and stopping heights (module docstring).
@@ -399,6 +408,11 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     stopping_weight : float
         Weight of each stopping-height residual against one run's profile residual (>= 0;
         0: the stopping heights are only compared, not fitted).
+    surface_velocity_weight, flow_rate_weight : float
+        Weights (>= 0) of each run's relative surface-velocity error u_s,model/u_s,DEM − 1 and
+        flow-rate error q_model/q_DEM − 1 as residuals beside its profile, whose residuals sum
+        to its relative L2 error squared; 0 leaves them out (defaults
+        :data:`SURFACE_VELOCITY_WEIGHT`, :data:`FLOW_RATE_WEIGHT`).
     n_elements : int
         P2 elements per solve during the fit.
 
@@ -412,6 +426,8 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     if not observations:
         raise ValueError("calibrate_nonlocal: no DEM runs given")
     check_number("stopping_weight", stopping_weight, low=0.0, owner="calibrate_nonlocal")
+    check_number("surface_velocity_weight", surface_velocity_weight, low=0.0, owner="calibrate_nonlocal")
+    check_number("flow_rate_weight", flow_rate_weight, low=0.0, owner="calibrate_nonlocal")
     _check_closure(closure)
     friction = _friction_names(local) if fit_friction else ()
     start = FIT_START if initial is None else initial
@@ -460,6 +476,10 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
     folds = fit_weakening or fit_cooperativity_decay
     missed_errors = (NoSteadyFlowError, RuntimeError) if folds else (NoSteadyFlowError,)
 
+    # the surface velocity's and the flow rate's relative errors, where weighted
+    summary_kept = np.array([surface_velocity_weight > 0.0, flow_rate_weight > 0.0])
+    summary_weights = np.array([surface_velocity_weight, flow_rate_weight])[summary_kept]
+
     def residuals(x):
         try:
             model = model_of(x)
@@ -469,7 +489,7 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
         for k, obs in enumerate(observations):
             # a trial friction law without a steady flow at this inclination (or none at all):
             # the run counts as missed entirely, as by a layer at rest
-            missed = np.full(obs.z.size, -1.0 / math.sqrt(obs.z.size))
+            missed = np.concatenate([np.full(obs.z.size, -1.0 / math.sqrt(obs.z.size)), -summary_weights])
             if model is None:
                 out.append(missed)
                 continue
@@ -483,6 +503,9 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             u_model = np.interp(obs.z, profile.z, profile.u, right=profile.u[-1])
             norm = float(np.sqrt(np.mean(obs.u ** 2)))
             out.append((u_model - obs.u) / (norm * math.sqrt(obs.z.size)))
+            relative = np.array([profile.surface_velocity / obs.surface_velocity,
+                                 profile.mass_flux / obs.flow_rate])[summary_kept] - 1.0
+            out.append(summary_weights * relative)
         for s in stopping:
             try:
                 relative = 1.0 if model is None else min(stopping_height(model, s.theta_deg) / s.height - 1.0,
@@ -590,7 +613,9 @@ def _key_digits(value):
 
 def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: Sequence[StoppingObservation],
             stopping_weight: float = STOPPING_WEIGHT, fit_friction: bool = False,
-            fit_weakening: bool = False, fit_cooperativity_decay: bool = False) -> str:
+            fit_weakening: bool = False, fit_cooperativity_decay: bool = False,
+            surface_velocity_weight: float = SURFACE_VELOCITY_WEIGHT,
+            flow_rate_weight: float = FLOW_RATE_WEIGHT) -> str:
     """A digest of everything :func:`calibrate_nonlocal` depends on (the runs' data, the local
     model, the closure, the stopping heights, what is fitted), to recognise a stored fit of the
     same problem."""
@@ -610,6 +635,9 @@ def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: S
                               "stopping_weight": float(stopping_weight), "fit_friction": bool(fit_friction),
                               **({"fit_weakening": True} if fit_weakening else {}),
                               **({"fit_cooperativity_decay": list(COOPERATIVITY_PARAMETERS)}
-                                 if fit_cooperativity_decay else {})},
+                                 if fit_cooperativity_decay else {}),
+                              **({"surface_velocity_weight": float(surface_velocity_weight)}
+                                 if surface_velocity_weight > 0 else {}),
+                              **({"flow_rate_weight": float(flow_rate_weight)} if flow_rate_weight > 0 else {})},
                              sort_keys=True).encode())
     return digest.hexdigest()

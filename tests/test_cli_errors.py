@@ -194,3 +194,11 @@ def test_compiling_is_announced_once_and_loading_from_the_cache_is_not(tmp_path)
             for _ in range(2)]
     assert runs[0].stderr.count("compiling the numba kernels") == 1, runs[0].stderr
     assert "compiling" not in runs[1].stderr and runs[1].returncode == 0
+
+
+@pytest.mark.parametrize("command", ["compare", "calibrate"])
+@pytest.mark.parametrize("option, value", [("--surface-velocity-weight", "-1"), ("--flow-rate-weight", "nan")])
+def test_negative_or_nan_summary_weights_are_refused_before_any_work(tmp_path, capsys, command, option, value):
+    profiles = [] if command == "compare" else [str(ROOT / "dem_reference" / "data" / "reference" / "reference_theta28.h5")]
+    err = _errors(capsys, [command, *profiles, option, value, "--output", str(tmp_path / "out")])
+    assert f"{option} must be a finite number >= 0, got {value}" in err and not (tmp_path / "out").exists()

@@ -140,3 +140,30 @@ def test_a_run_the_fitted_model_cannot_solve_is_reported_not_raised(monkeypatch)
     again = NonlocalCalibration.from_dict(stored, LOCAL)
     assert math.isnan(again.runs[1].model_flow_rate)
     assert [run.to_dict() for run in again.runs] == [run.to_dict() for run in fit.runs]
+
+
+def test_summary_weights_trade_the_profile_for_the_surface_velocity_and_the_flow_rate():
+    # runs whose surface velocity and flow rate are 5 % above those of their own profiles: the
+    # profiles alone give back the generating model, and weighting the runs' surface-velocity
+    # (flow-rate) errors moves the optimum towards them at the profiles' expense
+    model = NonlocalRheology(LOCAL, TRUE)
+    exact = [_observation(model, theta, mass, f"{theta}-{mass}") for theta, mass in ((24, 9.0), (26, 14.0))]
+    runs = [dataclasses.replace(r, surface_velocity=1.05 * r.surface_velocity, flow_rate=1.05 * r.flow_rate)
+            for r in exact]
+
+    def fit(**weights):
+        return calibrate_nonlocal(runs, LOCAL, CLOSURE, n_elements=60, initial=TRUE, **weights)
+
+    plain, by_surface, by_flow_rate = fit(), fit(surface_velocity_weight=10.0), fit(flow_rate_weight=10.0)
+    assert plain.coefficients.nonlocal_amplitude == pytest.approx(0.6, rel=1e-3)
+    for weighted, key in ((by_surface, "surface_velocity_error"), (by_flow_rate, "flow_rate_error")):
+        error = [max(abs(getattr(r, key)) for r in f.runs) for f in (plain, weighted)]
+        profile = [max(r.profile_error for r in f.runs) for f in (plain, weighted)]
+        assert error[0] == pytest.approx(0.05 / 1.05, rel=1e-2)
+        assert error[1] < 0.5 * error[0] and profile[1] > 10 * profile[0]
+
+
+@pytest.mark.parametrize("name", ["surface_velocity_weight", "flow_rate_weight"])
+def test_bad_summary_weights_are_refused(name):
+    with pytest.raises(ValueError, match=f"{name} must be >= 0"):
+        calibrate_nonlocal([object()], LOCAL, CLOSURE, **{name: -1.0})

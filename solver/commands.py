@@ -224,11 +224,14 @@ def _add_summary_weight_arguments(parser) -> None:
                              "(default %(default)g)")
 
 
-def _check_summary_weights(args) -> None:
-    for name in ("surface_velocity_weight", "flow_rate_weight"):
-        value = getattr(args, name)
+def _summary_weights(args) -> dict[str, float]:
+    """--surface-velocity-weight and --flow-rate-weight, checked, as the keywords of
+    ``calibrate_nonlocal`` and ``compare``."""
+    weights = {name: getattr(args, name) for name in ("surface_velocity_weight", "flow_rate_weight")}
+    for name, value in weights.items():
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value:g}")
+    return weights
 
 
 def stopping_observations(path=None):
@@ -268,7 +271,7 @@ def run_compare(args: argparse.Namespace) -> int:
     from .fluidity_calibration import FLOW_RATE_WEIGHT, SURFACE_VELOCITY_WEIGHT
 
     files = [str(check_input_file(path, "profiles file")) for path in args.profiles]
-    _check_summary_weights(args)
+    weights = _summary_weights(args)
     check_output_directory(args.output, "--output")
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     if not files:
@@ -291,9 +294,7 @@ def run_compare(args: argparse.Namespace) -> int:
     comparison = compare(files, width=args.width, coefficients=args.coefficients,
                          n_elements=args.elements, stopping=stopping, stored_fits=stored,
                          before_nonlocal_fit=before_nonlocal_fit, weakening=args.weakening,
-                         cooperativity_decay=args.cooperativity_decay,
-                         surface_velocity_weight=args.surface_velocity_weight,
-                         flow_rate_weight=args.flow_rate_weight)
+                         cooperativity_decay=args.cooperativity_decay, **weights)
     if comparison.calibration is not None:
         print(comparison.calibration.format_table())
         print()
@@ -303,9 +304,10 @@ def run_compare(args: argparse.Namespace) -> int:
         options.append("--weakening" if args.weakening else "--no-weakening")
     if args.cooperativity_decay is not None:
         options.append("--cooperativity-decay" if args.cooperativity_decay else "--no-cooperativity-decay")
-    for name, default in (("surface_velocity_weight", SURFACE_VELOCITY_WEIGHT), ("flow_rate_weight", FLOW_RATE_WEIGHT)):
-        if getattr(args, name) != default:
-            options += [f"--{name.replace('_', '-')}", f"{getattr(args, name):g}"]
+    defaults = {"surface_velocity_weight": SURFACE_VELOCITY_WEIGHT, "flow_rate_weight": FLOW_RATE_WEIGHT}
+    for name, value in weights.items():
+        if value != defaults[name]:
+            options += [f"--{name.replace('_', '-')}", f"{value:g}"]
     if args.width != 1.0:
         options += ["--width", f"{args.width:g}"]
     written = write_report(comparison, args.output,
@@ -386,7 +388,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                                        cooperativity_decay_by_default, fit_key, weakening_by_default)
 
     paths = [str(check_input_file(path, "profiles file")) for path in args.profiles]
-    _check_summary_weights(args)
+    weights = _summary_weights(args)
     check_output_directory(args.output, "--output")
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     selection = BulkSelection(base_margin=args.base_margin, surface_margin=args.surface_margin,
@@ -407,8 +409,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
         weakening = weakening_by_default(stopping, weight) if args.weakening is None else args.weakening
         decay = (cooperativity_decay_by_default(stopping, weight) if args.cooperativity_decay is None
                  else args.cooperativity_decay)
-        weights = {"surface_velocity_weight": args.surface_velocity_weight,
-                   "flow_rate_weight": args.flow_rate_weight}
         fit = calibrate_nonlocal(observations, local, closure, stopping, stopping_weight=weight,
                                  fit_friction=fit_friction, fit_weakening=weakening,
                                  fit_cooperativity_decay=decay, **weights)

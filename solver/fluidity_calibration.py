@@ -503,9 +503,9 @@ def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
             u_model = np.interp(obs.z, profile.z, profile.u, right=profile.u[-1])
             norm = float(np.sqrt(np.mean(obs.u ** 2)))
             out.append((u_model - obs.u) / (norm * math.sqrt(obs.z.size)))
-            relative = np.array([profile.surface_velocity / obs.surface_velocity,
-                                 profile.mass_flux / obs.flow_rate])[summary_kept] - 1.0
-            out.append(summary_weights * relative)
+            summary_errors = np.array([profile.surface_velocity / obs.surface_velocity,
+                                       profile.mass_flux / obs.flow_rate])[summary_kept] - 1.0
+            out.append(summary_weights * summary_errors)
         for s in stopping:
             try:
                 relative = 1.0 if model is None else min(stopping_height(model, s.theta_deg) / s.height - 1.0,

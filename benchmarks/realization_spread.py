@@ -26,7 +26,8 @@ import numpy as np
 
 
 def relative_l2(z, u, z_ref, u_ref) -> float:
-    """‖u − u_ref‖/‖u_ref‖ on the grid ``z_ref`` (u interpolated there, held beyond its end)."""
+    """‖u − u_ref‖/‖u_ref‖ on the grid ``z_ref`` (u interpolated there, held beyond its end):
+    one DEM realization against another."""
     on_grid = np.interp(z_ref, z, u, right=u[-1])
     return float(np.sqrt(np.mean((on_grid - u_ref) ** 2)) / np.sqrt(np.mean(u_ref ** 2)))
 
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     from rheology.profiles import Profiles
     from solver.commands import stopping_observations, stored_nonlocal_fits
     from solver.compare import MODELS, compare
-    from solver.fluidity_calibration import FlowObservation
+    from solver.fluidity_calibration import FlowObservation, RunFit
 
     shipped = {path.name: path for path in reference_files()}
     others = {name: [Path(d) / name for d in args.directories if (Path(d) / name).is_file()]
@@ -83,9 +84,9 @@ def main(argv=None) -> int:
             spread = relative_l2(obs.z, obs.u, reference.z, reference.u) if obs is not reference else 0.0
             line = f"{name:28s} {obs.label:12s} {obs.flow_rate:8.4g} {obs.surface_velocity:7.4g} {100 * spread:17.1f}%"
             if flow is not None:
-                line += (f"   {100 * (flow.mass_flux / obs.flow_rate - 1):+6.1f}% "
-                         f"{100 * (flow.surface_velocity / obs.surface_velocity - 1):+6.1f}% "
-                         f"{100 * relative_l2(flow.z, flow.u, obs.z, obs.u):5.1f}%")
+                fit = RunFit.of(flow, obs)
+                line += (f"   {100 * fit.flow_rate_error:+6.1f}% {100 * fit.surface_velocity_error:+6.1f}% "
+                         f"{100 * fit.profile_error:5.1f}%")
             print(line)
     return 0
 

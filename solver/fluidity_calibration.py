@@ -191,6 +191,21 @@ class RunFit:
         """Inverse of :meth:`to_dict`."""
         return cls(**{key: _number_from_json(value) for key, value in data.items()})
 
+    @classmethod
+    def of(cls, profile, observation: "FlowObservation") -> "RunFit":
+        """A model's steady flow ``profile`` (FlowProfile) against the DEM run ``observation``:
+        the profile error ‖u_model − u_DEM‖/‖u_DEM‖ at the run's grid points (the model's u
+        held at its surface value above its height), and the relative flow-rate and
+        surface-velocity errors."""
+        z = observation.z
+        u_model = np.interp(z, profile.z, profile.u, right=profile.u[-1])
+        norm = float(np.sqrt(np.mean(observation.u ** 2)))
+        error = float(np.sqrt(np.mean((u_model - observation.u) ** 2)) / norm)
+        q = profile.mass_flux
+        return cls(observation.label, observation.theta_deg, profile.height, q, profile.surface_velocity,
+                   error, q / observation.flow_rate - 1.0,
+                   profile.surface_velocity / observation.surface_velocity - 1.0, profile.status)
+
 
 @dataclass(frozen=True, eq=False)
 class NonlocalCalibration:
@@ -301,15 +316,7 @@ def predict_observation(model, observation: FlowObservation, closure, n_elements
     """The model's steady flow for a DEM run (same θ and mass) and its RunFit."""
     problem = ChuteProblem(observation.theta_deg, 1.0, model, density=closure, n_elements=n_elements)
     profile = solve_steady_for_mass(problem, observation.mass)
-    z = observation.z
-    u_model = np.interp(z, profile.z, profile.u, right=profile.u[-1])
-    norm = float(np.sqrt(np.mean(observation.u ** 2)))
-    error = float(np.sqrt(np.mean((u_model - observation.u) ** 2)) / norm)
-    q = profile.mass_flux
-    fit = RunFit(observation.label, observation.theta_deg, profile.height, q, profile.surface_velocity,
-                 error, q / observation.flow_rate - 1.0,
-                 profile.surface_velocity / observation.surface_velocity - 1.0, profile.status)
-    return profile, fit
+    return profile, RunFit.of(profile, observation)
 
 
 def weakening_by_default(stopping: Sequence[StoppingObservation], stopping_weight: float = STOPPING_WEIGHT) -> bool:

@@ -8,6 +8,7 @@ depth). Bulk points follow ``rheology.calibration.BulkSelection`` (Sec. V C).
 
     python benchmarks/validation_tables.py            # the shipped dataset
     python benchmarks/validation_tables.py FILES...   # other profile files
+    python benchmarks/validation_tables.py --runs     # the table of runs (heights, detection, drifts)
 
 With ``--compare DIR/comparison.json`` (of ``chute compare --output DIR``) it prints instead the
 DEM-versus-continuum tables: flow rate, surface velocity and bulk I of the DEM and each model's
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -180,6 +182,44 @@ def non_local_variants(paths, names) -> None:
     error_ranges(merged, [name for name, _, _ in columns], {name: name for name, _, _ in columns})
 
 
+def _drifts(message: str) -> str:
+    """'E +0.043 ± 0.079, ū +0.0192 ± 0.044' from a run's status message."""
+    import re
+
+    found = re.search(r"E (\S+) ± (\S+), u (\S+) ± (\S+)\)", message)
+    if not found:
+        return message
+    e, de, u, du = (float(v) for v in found.groups())
+    return f"E {e:+.3g} ± {de:.2g}, ū {u:+.3g} ± {du:.2g}".replace("-", "−")
+
+
+def dataset_table(files) -> None:
+    """The table of runs of docs/validation.md's "Reference dataset": h = z_s (w = 1), θ_stop(h)
+    of Eq 2, detection times and detector drifts (of each realization of an ensemble), and the
+    stationarity of the window (second minus first half of ū, in standard errors)."""
+    from dem_reference.reference import stopping_angle_deg
+
+    print("| run | θ | N | h (z_s) | θ_stop(h), Eq 2 | steady detected at t | detector drifts over the "
+          "averaging window | stationarity (2nd − 1st half of ū) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for path in files:
+        profiles = Profiles.read(path)
+        prov = profiles.provenance
+        selection = select_bulk(profile_points(profiles.width(WIDTH)), WIDTH, BulkSelection(),
+                                float(prov.get("base_height", 0.0)))
+        height = float(selection["surface_height"])
+        seeds = np.atleast_1d(prov.get("seeds", prov["seed"]))
+        times = np.atleast_1d(prov.get("realization_steady_times", prov["steady_time"]))
+        messages = str(prov["status_message"]).split("; seed ") if seeds.size > 1 else [str(prov["status_message"])]
+        drifts = [_drifts(m) for m in messages]
+        if seeds.size > 1:
+            drifts = [f"{seed}: {d}" for seed, d in zip(seeds, drifts)]
+        stem = Path(str(path)).stem
+        print(f"| `{stem}` | {float(prov['theta_deg']):g}° | {int(prov['n_flow'])} | {height:.1f} | "
+              f"{stopping_angle_deg(height):.1f}° | {' / '.join(f'{t:.0f}' for t in times)} | "
+              f"{'; '.join(drifts)} | {float(prov['stationarity_difference_sigma']):+.1f}σ |".replace("-", "−"))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="*", help="profile files (default: the shipped dataset)")
@@ -187,6 +227,8 @@ def main(argv=None) -> int:
     parser.add_argument("--variants", nargs="+", metavar="NAME=JSON",
                         help="comparison.json files of the same runs with different non-local fits: "
                              "print their non-local models side by side, under NAME")
+    parser.add_argument("--runs", action="store_true",
+                        help="print the table of runs of the dataset (heights, detection, drifts, stationarity)")
     args = parser.parse_args(argv)
     if args.compare:
         comparison_tables(args.compare)
@@ -202,6 +244,9 @@ def main(argv=None) -> int:
         from dem_reference.reference import reference_files
 
         files = reference_files()
+    if args.runs:
+        dataset_table(files)
+        return 0
     rows = [run_tables(f) for f in files]
     print("| run | bulk I | μ = −σxz/σzz (tan θ) | σzz/p | Δφ [deg] (paper) | Λ12 (paper) | "
           "s_D* (paper) | K (paper) | K_y (paper) | ν |")

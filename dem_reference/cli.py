@@ -367,8 +367,9 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
                             "e.g. reference_theta22_n2000; stopping_heights for the brackets of "
                             "h_stop)")
     group.add_argument("--reference-seed", type=int, default=None, metavar="SEED",
-                       help="with --reference: seed every profile run with SEED instead of the dataset's "
-                            "(another trajectory of the same flows, for a statistical regeneration check: "
+                       help="with --reference: seed the first realization of every profile run with SEED "
+                            "instead of the dataset's (an ensemble run of k realizations: SEED ... SEED+k-1; "
+                            "other trajectories of the same flows, for a statistical regeneration check: "
                             "dem_reference.reference.compare_datasets); the stopping heights keep their seeds")
     group.add_argument("--sweep-theta-deg", type=float, nargs="+", default=None, metavar="THETA",
                        help="inclinations of a sweep (degrees)")

@@ -42,7 +42,14 @@ less than ~4° above θ_stop keep slowing down for hundreds of time units). The 
   drifts fail the detector's test is rejected and the detector looks again
   (``dem_reference.chute``), so a slow fluctuation of a thin flow delays its profiles instead
   of losing them; stationarity over the window is also recorded from block averages of the
-  mean velocity (first half vs second half, provenance attributes ``stationarity_*``).
+  mean velocity (first half vs second half, provenance attributes ``stationarity_*``);
+- each run with N < ``THIN_N_FLOW`` is an ensemble of ``THIN_REALIZATIONS`` = 3
+  realizations, seeds 2013, 2014 and 2015 (three rough bases and insertions): thin layers on
+  different bases of this small box differ in flow rate and profile by more than a window's
+  statistical error, so one base would be a sample, not the flow. The realizations' final
+  coarse-graining sums are added (``CoarseGraining.add_state``), which is one coarse graining
+  over the snapshots of all three; their work directories are ``<name>_seed<seed>``, and the
+  file's ``seeds``, ``n_accumulations`` and ``realization_*`` attributes record them.
 
 Stopping heights: at each inclination of :data:`STOPPING_N_FLOWS`, layers of four sizes, each
 with every seed of :data:`STOPPING_SEEDS`, run with the detector off for
@@ -65,7 +72,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 __all__ = [
     "REFERENCE_BOX",
@@ -75,6 +82,7 @@ __all__ = [
     "THIN_N_FLOW",
     "THIN_AVERAGING_TIME",
     "THIN_MAX_TIME",
+    "THIN_REALIZATIONS",
     "RUN_IN_TIME",
     "DRIFT_SIGNIFICANCE",
     "THICKNESS_SERIES",
@@ -91,6 +99,7 @@ __all__ = [
     "stopping_angle_deg",
     "start_velocity_scale",
     "stationarity",
+    "ensemble_stationarity",
     "STOPPING_N_FLOWS",
     "STOPPING_SEEDS",
     "STOPPING_MAX_TIME",
@@ -114,6 +123,10 @@ AVERAGING_TIME = 200.0
 THIN_N_FLOW = 1000
 THIN_AVERAGING_TIME = 1000.0
 THIN_MAX_TIME = 3500.0
+#: Realizations (seeds ``SEED``, ``SEED + 1``, ...: other rough bases and insertions) whose
+#: coarse-graining sums make up each run with N < ``THIN_N_FLOW``: the profiles of thin layers
+#: on different bases differ by more than one window's statistical error.
+THIN_REALIZATIONS = 3
 #: Time between coarse-grained snapshots (paper: t_c/2 = 0.0025).
 SNAPSHOT_INTERVAL = 0.05
 #: Every run flows at least this long before the detector looks (ChuteParams.run_in_time):
@@ -180,10 +193,44 @@ REFERENCE_FIELDS = (
 
 @dataclass(frozen=True)
 class ReferenceRun:
-    """One run of the reference dataset: a name (file stem) and its ChuteParams."""
+    """One run of the reference dataset.
+
+    Attributes
+    ----------
+    name : str
+        File stem of its profiles.
+    params : ChuteParams
+        The run (of its first realization: ``params.seed == seeds[0]``).
+    seeds : tuple of int
+        Seeds (base and insertion) of its realizations; default ``(params.seed,)``. With
+        several, the file holds the ensemble average: the realizations' coarse-graining sums
+        added (``CoarseGraining.add_state``).
+    """
 
     name: str
     params: object
+    seeds: tuple = ()
+
+    def __post_init__(self):
+        seeds = tuple(int(seed) for seed in self.seeds) or (int(self.params.seed),)
+        if seeds[0] != self.params.seed or len(set(seeds)) != len(seeds):
+            raise ValueError(f"ReferenceRun {self.name}: seeds {seeds} must be distinct and start "
+                             f"with params.seed = {self.params.seed}")
+        object.__setattr__(self, "seeds", seeds)
+
+    def realizations(self) -> tuple[tuple[str, object], ...]:
+        """(work name, ChuteParams) of each realization: the run's own name for a single one,
+        ``<name>_seed<seed>`` for each of several."""
+        if len(self.seeds) == 1:
+            return ((self.name, self.params),)
+        return tuple((f"{self.name}_seed{seed}", dataclasses.replace(self.params, seed=seed))
+                     for seed in self.seeds)
+
+    def reseeded(self, seed: int) -> "ReferenceRun":
+        """The same run with the seeds ``seed``, ``seed + 1``, ... (as many as it has)."""
+        seeds = tuple(int(seed) + k for k in range(len(self.seeds)))
+        return dataclasses.replace(self, params=dataclasses.replace(self.params, seed=seeds[0]),
+                                   seeds=seeds)
 
 
 def _params(theta_deg: float, n_flow: int = REFERENCE_N_FLOW, steady_window: float = STEADY_WINDOW):
@@ -206,7 +253,8 @@ def reference_runs() -> tuple[ReferenceRun, ...]:
     runs += [(n_flow, theta, TALL_STEADY_WINDOW if n_flow >= SERIES_TALL_N_FLOW else STEADY_WINDOW,
               f"_n{n_flow}") for theta, n_flows in THICKNESS_SERIES.items() for n_flow in n_flows]
     runs.sort(key=lambda run: -run[0])
-    return tuple(ReferenceRun(f"reference_theta{theta:g}{suffix}", _params(theta, n_flow, window))
+    return tuple(ReferenceRun(f"reference_theta{theta:g}{suffix}", _params(theta, n_flow, window),
+                              tuple(SEED + k for k in range(THIN_REALIZATIONS if n_flow < THIN_N_FLOW else 1)))
                  for n_flow, theta, window, suffix in runs)
 
 
@@ -430,13 +478,19 @@ def run_reference(directory: str | os.PathLike = "chute-reference",
                   only: Sequence[str] | None = None, seed: int | None = None):
     """Run the reference dataset and write its profile files.
 
+    Every realization of every run (:attr:`ReferenceRun.realizations`) is one task of the
+    sweep; a run of several realizations gets its profiles from their summed coarse-graining
+    states (the final accumulator of each realization's checkpoint,
+    ``CoarseGraining.add_state``): one coarse graining over the snapshots of all of them.
+
     Parameters
     ----------
     directory : path
         Where the slim profile files go (default ``./chute-reference``); pass
         :func:`reference_directory` to update the files shipped in the package.
     work_directory : path
-        Checkpoints and full-size profiles of the runs (resumable: rerun the same command).
+        Checkpoints and full-size profiles of the realizations (resumable: rerun the same
+        command).
     workers : int
         Local processes (2 on the project's 2-core machines).
     scheduler : str or distributed.Client, optional
@@ -447,17 +501,17 @@ def run_reference(directory: str | os.PathLike = "chute-reference",
         default all. The runs are independent, so a subset gives the same files as a full
         regeneration.
     seed : int, optional
-        Seed of every run instead of :data:`SEED` (base and insertion): another trajectory
-        of the same flows, which :func:`compare_datasets` compares with the shipped files
-        within their statistical errors on any machine.
+        Seed of the first realization of every run instead of :data:`SEED` (a run of k
+        realizations takes ``seed``, ..., ``seed + k − 1``): other trajectories of the same
+        flows, which :func:`compare_datasets` compares with the shipped files within their
+        statistical errors on any machine.
 
     Returns
     -------
     list of SweepOutcome
-        One per run; runs that did not become steady produce no file.
+        One per run (of a run of several realizations: steady if all of them are, times and
+        snapshots summed); runs that did not become steady produce no file.
     """
-    from rheology.profiles import Profiles
-
     from .sweep import SweepTask, run_sweep
 
     runs = select_runs(only)  # before anything is made
@@ -465,31 +519,98 @@ def run_reference(directory: str | os.PathLike = "chute-reference",
         from rheology.base import check_number
 
         check_number("seed", seed, low=0, integer=True)
-        runs = [dataclasses.replace(run, params=dataclasses.replace(run.params, seed=int(seed))) for run in runs]
+        runs = [run.reseeded(seed) for run in runs]
     target = Path(directory)
     target.mkdir(parents=True, exist_ok=True)
-    tasks = [SweepTask(run.params, run.name, os.fspath(work_directory), threads_per_task=1,
+    tasks = [SweepTask(params, name, os.fspath(work_directory), threads_per_task=1,
                        checkpoint_every=25.0, progress=progress and workers == 1,
-                       bagnold_velocity_scale=start_velocity_scale(run.params),
+                       bagnold_velocity_scale=start_velocity_scale(params),
                        extra_provenance={"dataset": "dem_reference.reference",
                                          "regenerate": "chute dem --reference"})
-             for run in runs]
-    outcomes = run_sweep(tasks, workers=workers, scheduler=scheduler, progress=progress)
-    written = []
-    for outcome in outcomes:
-        if outcome.profiles_path is None:
-            continue
-        from .chute import read_result
+             for run in runs for name, params in run.realizations()]
+    outcomes = {o.name: o for o in run_sweep(tasks, workers=workers, scheduler=scheduler, progress=progress)}
+    tasks_of = {task.name: task for task in tasks}
+    finished = []
+    for run in runs:
+        parts = [outcomes[name] for name, _ in run.realizations()]
+        path = target / f"{run.name}.h5"
+        if all(part.profiles_path is not None for part in parts):
+            profiles = _run_profiles(run, [tasks_of[part.name] for part in parts], Path(work_directory))
+            profiles.write(path)
+            os.chmod(path, 0o644)
+        else:
+            path = None
+        finished.append(_run_outcome(run, parts, path))
+    return finished
 
-        path = target / Path(outcome.profiles_path).name
-        profiles = slim_profiles(Profiles.read(outcome.profiles_path))
-        result = read_result(Path(work_directory) / outcome.name / "result.h5")
-        profiles.provenance.update(stationarity(result))
-        profiles.write(path)
-        os.chmod(path, 0o644)
-        written.append(path)
-    return [dataclasses.replace(o, profiles_path=str(target / Path(o.profiles_path).name))
-            if o.profiles_path else o for o in outcomes]
+
+def _run_profiles(run: ReferenceRun, tasks, work_directory: Path):
+    """The slim profiles of a run from its realizations' tasks (all steady)."""
+    import numpy as np
+
+    from rheology.profiles import Profiles
+
+    from .checkpoint import read_checkpoint
+    from .chute import read_result
+    from .profiles_run import make_coarse_graining
+    from .sweep import checkpointed_state
+
+    results = [read_result(work_directory / task.name / "result.h5") for task in tasks]
+    first = Profiles.read(tasks[0].profiles_path)
+    if len(tasks) == 1:
+        profiles = slim_profiles(first)
+        profiles.provenance.update(stationarity(results[0]))
+        return profiles
+    merged = make_coarse_graining(run.params, widths=tasks[0].widths, dz=tasks[0].dz)
+    for task in tasks:
+        stored = read_checkpoint(work_directory / task.name / "checkpoint.h5")
+        merged.add_state(checkpointed_state(stored["accumulators"][0]))
+    windows = [stationarity(result) for result in results]
+    provenance = {**first.provenance, **merged.provenance(), **ensemble_stationarity(windows),
+                  "run_name": run.name, "label": run.name,
+                  "seeds": np.array(run.seeds, dtype=np.int64),
+                  "realization_steady_times": np.array([r.steady_time for r in results]),
+                  "status_message": "; ".join(f"seed {s}: {r.message}" for s, r in zip(run.seeds, results)),
+                  "wall_time_s": float(sum(r.wall_time for r in results))}
+    return slim_profiles(merged.profiles(provenance=provenance))
+
+
+def _run_outcome(run: ReferenceRun, parts, path):
+    """The SweepOutcome of a run from those of its realizations."""
+    if len(parts) == 1:
+        return dataclasses.replace(parts[0], profiles_path=None if path is None else str(path))
+    unsteady = [part for part in parts if part.status != "steady"]
+    status = unsteady[0].status if unsteady else "steady"
+    message = "; ".join(f"seed {seed}: {part.message}" for seed, part in zip(run.seeds, parts))
+    return dataclasses.replace(parts[0], name=run.name, status=status, message=message,
+                               profiles_path=None if path is None else str(path),
+                               n_snapshots=sum(part.n_snapshots for part in parts),
+                               wall_time=sum(part.wall_time for part in parts))
+
+
+def ensemble_stationarity(windows: Sequence[Mapping[str, float]]) -> dict:
+    """The block-average check (:func:`stationarity`) of an ensemble of realizations.
+
+    Returns the means of the realizations' half-window velocities and the error of the mean
+    difference (errors added in quadrature, over the number of realizations), with each
+    realization's window mean (``realization_u_mean``) and the standard error of their mean
+    from their spread (``realization_u_error``), which, unlike the temporal error, includes
+    the differences between the realizations' bases.
+    """
+    import numpy as np
+
+    if len(windows) < 2:
+        raise ValueError("ensemble_stationarity needs at least two realizations")
+    n = len(windows)
+    first = float(np.mean([w["stationarity_u_first_half"] for w in windows]))
+    second = float(np.mean([w["stationarity_u_second_half"] for w in windows]))
+    error = math.sqrt(sum(w["stationarity_difference_error"] ** 2 for w in windows)) / n
+    means = np.array([0.5 * (w["stationarity_u_first_half"] + w["stationarity_u_second_half"]) for w in windows])
+    return {"stationarity_u_first_half": first, "stationarity_u_second_half": second,
+            "stationarity_difference_error": error,
+            "stationarity_difference_sigma": (second - first) / error if error > 0 else math.nan,
+            "realization_u_mean": means,
+            "realization_u_error": float(means.std(ddof=1) / math.sqrt(n))}
 
 
 @dataclass(frozen=True)
@@ -532,8 +653,12 @@ class RegenerationCheck:
 
 
 def _window_velocity(profiles) -> tuple[float, float]:
+    """Mean velocity of a run's window(s) and its error: from the realizations' spread for an
+    ensemble, else half the error of the window halves' difference."""
     prov = profiles.provenance
     first, second = prov["stationarity_u_first_half"], prov["stationarity_u_second_half"]
+    if "realization_u_error" in prov:
+        return 0.5 * (float(first) + float(second)), float(prov["realization_u_error"])
     return 0.5 * (float(first) + float(second)), 0.5 * float(prov["stationarity_difference_error"])
 
 

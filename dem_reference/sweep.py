@@ -36,7 +36,7 @@ import os
 import signal
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 from rheology.atomic import atomic_write_text, exclusive_directory
 from rheology.base import check_number
@@ -56,6 +56,7 @@ __all__ = [
     "sweep_tasks",
     "run_task",
     "run_sweep",
+    "checkpointed_state",
     "coarse_graining_range",
     "bagnold_initial_configuration",
 ]
@@ -172,6 +173,20 @@ def _outcome(task: SweepTask, result, path: str | None) -> SweepOutcome:
                         float(result.steps_per_second))
 
 
+def checkpointed_state(stored: Mapping[str, Any]) -> dict:
+    """A CoarseGraining state as ``get_state`` gives it, from a task's checkpoint
+    (``read_checkpoint(...)["accumulators"][0]``): text entries decoded."""
+    import numpy as np
+
+    decoded = {}
+    for key, value in stored.items():
+        if key.startswith("text:"):
+            decoded[key[5:]] = np.array(bytes(np.asarray(value, dtype=np.uint8)).decode())
+        else:
+            decoded[key] = value
+    return decoded
+
+
 class _CheckpointedAccumulator:
     """Wraps a CoarseGraining so that its state survives the chute's HDF5 checkpoints:
     string entries (the configuration) are stored as uint8 bytes and decoded on restore."""
@@ -195,15 +210,7 @@ class _CheckpointedAccumulator:
         return state
 
     def set_state(self, state) -> None:
-        import numpy as np
-
-        decoded = {}
-        for key, value in state.items():
-            if key.startswith("text:"):
-                decoded[key[5:]] = np.array(bytes(np.asarray(value, dtype=np.uint8)).decode())
-            else:
-                decoded[key] = value
-        self.accumulator.set_state(decoded)
+        self.accumulator.set_state(checkpointed_state(state))
 
 
 def run_task(task: SweepTask) -> SweepOutcome:

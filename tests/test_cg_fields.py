@@ -278,6 +278,59 @@ def test_streaming_state_roundtrip_and_compute(tmp_path):
         resumed.set_state({"config": state["config"]})
 
 
+def test_added_states_equal_one_accumulation_over_all_snapshots():
+    """Ensemble averaging by summed states (add_state): three accumulations of 2, 1 and 2
+    snapshots give the profiles of one accumulation over all five, ratios included."""
+    rng = np.random.default_rng(21)
+    box = (3.0, 2.0)
+    kwargs = dict(box=box, z_min=-2, z_max=5, dz=0.05, widths=(0.05, 1.0))
+    groups = [[random_snapshot(rng, box=box, time=t) for t in times]
+              for times in ((10.0, 10.5), (3.0,), (7.0, 7.25))]
+    whole = CoarseGraining(**kwargs)
+    states = []
+    for group in groups:
+        part = CoarseGraining(**kwargs)
+        for snapshot in group:
+            whole.accumulate(snapshot)
+            part.accumulate(snapshot)
+        states.append(part.get_state())
+    merged = CoarseGraining(**kwargs)
+    for state in states:
+        merged.add_state(state)
+    restored = CoarseGraining(**kwargs)
+    restored.set_state(merged.get_state())
+    assert merged.n_snapshots == restored.n_snapshots == 5
+    assert merged.n_accumulations == restored.n_accumulations == 3
+    for w in (0.05, 1.0):
+        a, b = whole.fields(w), restored.fields(w)
+        # the same sums in another grouping: values ≲ 10 agree within a few eps of the largest
+        for key in ("density", "momentum_density", "contact_stress", "kinetic_stress", "stress",
+                    "fabric", "traction"):
+            np.testing.assert_allclose(b[key], a[key], rtol=0, atol=1e-12 * np.abs(a[key]).max(),
+                                       err_msg=f"{key}, w={w}")
+        occupied = a["density"] > 1e-6 * a["density"].max()
+        for key in ("velocity", "granular_temperature"):
+            np.testing.assert_allclose(b[key][occupied], a[key][occupied], rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{key}, w={w}")
+    prov = restored.profiles().provenance
+    # the windows' lengths summed (0.5 + 0 + 0.25), spacing over the 5 − 3 gaps inside them
+    assert prov["n_accumulations"] == 3 and prov["n_snapshots"] == 5
+    assert prov["averaging_window"] == pytest.approx(0.75)
+    assert prov["snapshot_interval"] == pytest.approx(0.375)
+    assert (prov["time_first"], prov["time_last"]) == (3.0, 10.5)
+    assert "n_accumulations" not in whole.profiles().provenance
+    with pytest.raises(ValueError, match="several accumulations"):
+        merged.accumulate(groups[0][0])
+    with pytest.raises(ValueError, match="different configuration"):
+        CoarseGraining(**{**kwargs, "dz": 0.1}).add_state(states[0])
+    with pytest.raises(ValueError, match="holds no snapshot"):
+        merged.add_state(CoarseGraining(**kwargs).get_state())
+    fewer = CoarseGraining(**kwargs)
+    fewer.accumulate(random_snapshot(rng, n=9, box=box))
+    with pytest.raises(ValueError, match="9 flow particles, this accumulation 10"):
+        merged.add_state(fewer.get_state())
+
+
 def test_derived_fields_are_consistent():
     rng = np.random.default_rng(6)
     box = (3.0, 2.0)

@@ -136,6 +136,17 @@ def test_reference_run_selection():
     # every run is a single-thread run with the dataset's seed: that is what makes the
     # shipped files reproducible bit for bit
     assert all(run.params.n_threads == 1 and run.params.seed == 2013 for run in everything)
+    # the thin runs are ensembles of consecutive seeds, the others single realizations
+    from dem_reference.reference import THIN_N_FLOW, THIN_REALIZATIONS
+
+    for run in everything:
+        count = THIN_REALIZATIONS if run.params.n_flow < THIN_N_FLOW else 1
+        assert run.seeds == tuple(range(2013, 2013 + count)), run.name
+        names = [name for name, _ in run.realizations()]
+        assert names == ([run.name] if count == 1 else [f"{run.name}_seed{s}" for s in run.seeds])
+        assert [params.seed for _, params in run.realizations()] == list(run.seeds)
+    with pytest.raises(ValueError, match="distinct and start with params.seed = 2013"):
+        dataclasses.replace(everything[0], seeds=(2014, 2015))
 
 
 def test_reference_seed_gives_the_same_runs_with_another_seed(tmp_path, monkeypatch, capsys):
@@ -144,12 +155,26 @@ def test_reference_seed_gives_the_same_runs_with_another_seed(tmp_path, monkeypa
     from solver.cli import main
 
     captured = []
-    monkeypatch.setattr(sweep, "run_sweep", lambda tasks, **kwargs: captured.extend(tasks) or [])
-    run_reference(tmp_path / "ref", tmp_path / "work", only=["reference_theta28", "reference_theta26"], seed=2014)
-    (defined_26, defined_28) = select_runs(["reference_theta26", "reference_theta28"])
-    assert [task.name for task in captured] == ["reference_theta26", "reference_theta28"]
-    for task, run in zip(captured, (defined_26, defined_28)):
-        assert task.params == dataclasses.replace(run.params, seed=2014)
+
+    class Captured(Exception):
+        pass
+
+    def capture(tasks, **kwargs):
+        captured.extend(tasks)
+        raise Captured
+
+    monkeypatch.setattr(sweep, "run_sweep", capture)
+    with pytest.raises(Captured):
+        run_reference(tmp_path / "ref", tmp_path / "work", only=["reference_theta28", "reference_theta24_n1200"],
+                      seed=3000)
+    (defined_tall, defined_28) = select_runs(["reference_theta24_n1200", "reference_theta28"])
+    assert len(defined_tall.seeds) == 1 and len(defined_28.seeds) == 3
+    # a single realization takes the seed, an ensemble of three the seed and the next two
+    assert [task.name for task in captured] == ["reference_theta24_n1200"] + [
+        f"reference_theta28_seed{seed}" for seed in (3000, 3001, 3002)]
+    expected = [dataclasses.replace(defined_tall.params, seed=3000)] + [
+        dataclasses.replace(defined_28.params, seed=seed) for seed in (3000, 3001, 3002)]
+    assert [task.params for task in captured] == expected
 
     assert main(["dem", "--reference-seed", "2014", "--no-progress"]) == 2
     assert "--reference-seed needs --reference" in capsys.readouterr().err
@@ -157,6 +182,45 @@ def test_reference_seed_gives_the_same_runs_with_another_seed(tmp_path, monkeypa
     assert main(["dem", "--reference", "--reference-runs", "reference_theta28", "--reference-seed", "-1",
                  "--reference-dir", str(target), "--output", str(tmp_path / "w2"), "--no-progress"]) == 2
     assert "--reference-seed" in capsys.readouterr().err and not target.exists()
+
+
+def test_an_ensemble_run_is_one_coarse_graining_over_its_realizations(tmp_path, monkeypatch):
+    """A reference run of two realizations: its file is the sum of theirs — density and
+    momentum the snapshot-weighted means of the realizations' (sum rule), the velocity their
+    ratio — with the seeds, snapshots and windows of both in its provenance."""
+    from dem_reference import reference
+    from dem_reference.reference import ReferenceRun, run_reference
+
+    params = dataclasses.replace(TINY, theta_deg=2.0, n_threads=1)
+    run = ReferenceRun("reference_theta2", params, seeds=(3, 4))
+    monkeypatch.setattr(reference, "reference_runs", lambda: (run,))
+    (outcome,) = run_reference(tmp_path / "ref", tmp_path / "work", progress=False)
+    assert outcome.name == "reference_theta2" and outcome.status == "steady", outcome
+    merged = Profiles.read(outcome.profiles_path)
+    parts = [Profiles.read(tmp_path / "work" / f"reference_theta2_seed{seed}.h5") for seed in (3, 4)]
+    counts = np.array([part.provenance["n_snapshots"] for part in parts], dtype=float)
+    prov = merged.provenance
+    assert list(prov["seeds"]) == [3, 4] and prov["n_accumulations"] == 2 and prov["seed"] == 3
+    assert prov["n_snapshots"] == counts.sum() == outcome.n_snapshots
+    assert prov["averaging_window"] == pytest.approx(sum(p.provenance["averaging_window"] for p in parts))
+    assert prov["realization_u_mean"].shape == (2,) and prov["realization_u_error"] > 0
+    for width in (0.05, 1.0):
+        density = [np.asarray(part.width(width)["density"]) for part in parts]
+        momentum = [np.asarray(part.width(width)["momentum_density"]) for part in parts]
+        expected_density = (counts[0] * density[0] + counts[1] * density[1]) / counts.sum()
+        expected_momentum = (counts[0] * momentum[0] + counts[1] * momentum[1]) / counts.sum()
+        got = merged.width(width)
+        # sums regrouped: within a few eps of the largest value
+        np.testing.assert_allclose(got["density"], expected_density, rtol=0,
+                                   atol=1e-12 * expected_density.max())
+        occupied = expected_density > 1e-6 * expected_density.max()
+        np.testing.assert_allclose(np.asarray(got["velocity"])[occupied],
+                                   expected_momentum[occupied] / expected_density[occupied, None],
+                                   rtol=1e-9, atol=1e-12)
+    # the statistical comparison of two ensembles uses the realizations' spread
+    velocity, error = reference._window_velocity(merged)
+    assert error == prov["realization_u_error"]
+    assert velocity == pytest.approx(prov["realization_u_mean"].mean(), rel=1e-12)
 
 
 def test_every_shipped_file_is_a_run_of_the_current_definition():
@@ -169,11 +233,16 @@ def test_every_shipped_file_is_a_run_of_the_current_definition():
     from rheology.profiles import Profiles
 
     shipped = {path.stem: path for path in reference_files()}
-    definition = {run.name: run.params for run in reference_runs()}
+    runs = {run.name: run for run in reference_runs()}
+    definition = {name: run.params for name, run in runs.items()}
     assert sorted(shipped) == sorted(definition)
     for name, params in definition.items():
         provenance = Profiles.read(shipped[name]).provenance
         assert ChuteParams.from_dict(provenance["chute_params"]) == params, name
         window = THIN_AVERAGING_TIME if params.n_flow < THIN_N_FLOW else AVERAGING_TIME
         assert params.averaging_time == window
-        assert provenance["averaging_window"] == pytest.approx(window, rel=1e-3), name
+        seeds = runs[name].seeds
+        # an ensemble's window is the sum of its realizations' windows
+        assert provenance["averaging_window"] == pytest.approx(len(seeds) * window, rel=1e-3), name
+        assert list(np.atleast_1d(provenance.get("seeds", provenance["seed"]))) == list(seeds), name
+        assert provenance.get("n_accumulations", 1) == len(seeds), name

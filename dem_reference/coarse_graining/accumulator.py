@@ -293,11 +293,20 @@ class CoarseGraining:
         self._time_first = math.nan
         self._time_last = math.nan
         self._n_particles = 0
+        # accumulations summed by add_state (0 empty, 1 one run's snapshots) and, when
+        # more than one, the summed length of their windows
+        self._n_accumulations = 0
+        self._time_span = 0.0
 
     @property
     def n_snapshots(self) -> int:
         """Number of snapshots accumulated so far."""
         return self._n_snapshots
+
+    @property
+    def n_accumulations(self) -> int:
+        """Number of separate accumulations summed here (``add_state``; 1 for one run)."""
+        return self._n_accumulations
 
     @property
     def z(self) -> np.ndarray:
@@ -344,6 +353,8 @@ class CoarseGraining:
             "time_first": np.array(self._time_first),
             "time_last": np.array(self._time_last),
             "n_particles": np.array(self._n_particles, dtype=np.int64),
+            "n_accumulations": np.array(self._n_accumulations, dtype=np.int64),
+            "time_span": np.array(self._time_span),
             **({"star_moments": self._star.copy()} if self._reference is not None else {}),
             **per_thread,
         }
@@ -388,6 +399,9 @@ class CoarseGraining:
         self._time_first = float(state["time_first"])
         self._time_last = float(state["time_last"])
         self._n_particles = int(state["n_particles"])
+        # (absent from states written before add_state existed: one accumulation)
+        self._n_accumulations = int(state.get("n_accumulations", min(self._n_snapshots, 1)))
+        self._time_span = float(state.get("time_span", 0.0))
         if self._v is not None:
             self._size_range = [float(v) for v in np.asarray(state["size_range"])]
         if self._reference is not None:
@@ -514,6 +528,9 @@ class CoarseGraining:
             Flow particles and their contacts (each physical contact once; forces on the
             flow particle ``i``).
         """
+        if self._n_accumulations > 1:
+            raise ValueError("this coarse graining holds several accumulations summed by add_state; "
+                             "accumulate each in its own CoarseGraining and add its state")
         z, velocity, ci, cj, is_base, force, branch = self._check(snapshot)
         mass, volume = self._sizes(snapshot, z.size)
         if self._charges.shape[1] != z.size:
@@ -544,9 +561,62 @@ class CoarseGraining:
         time = float(getattr(snapshot, "time", math.nan))
         if self._n_snapshots == 0:
             self._time_first = time
+            self._n_accumulations = 1
         self._time_last = time
         self._n_snapshots += 1
         self._n_particles = z.size
+
+    def add_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Add another accumulation: ``get_state()`` of a coarse graining with the same
+        configuration, fed other snapshots.
+
+        The sums are additive (Eq 32 averages linear fields; every ratio — velocity, kinetic
+        stress, temperatures, Z, I — is formed from the summed linear fields), so afterwards
+        the profiles are those of one accumulation over the snapshots of both: e.g. the
+        ensemble average over realizations of the same flow (other bases and insertions).
+        The velocity is then the mean over all snapshots, and the kinetic stress, formed
+        against it, also holds the spread of the accumulations' mean velocities, as a time
+        average holds the slow wandering of one run's mean velocity.
+
+        Parameters
+        ----------
+        state : mapping
+            From ``get_state`` (of a live accumulator or a checkpoint); at least one snapshot,
+            the same number of flow particles as this accumulation (if it has any).
+
+        Raises
+        ------
+        ValueError
+            For another configuration (grid, widths, kernel, ...), an empty state, or another
+            particle number. The accumulation continues only through further ``add_state``.
+        """
+        other = CoarseGraining(**asdict(self.params), descriptors=self.descriptors, n_threads=1)
+        other._reference = self._reference
+        other.reset()
+        other.set_state(state)  # checks the configuration and the shapes
+        if other._n_snapshots == 0:
+            raise ValueError("add_state: the state holds no snapshot")
+        if self._n_snapshots == 0:
+            self.set_state(other.get_state())
+            return
+        if other._n_particles != self._n_particles:
+            raise ValueError(f"add_state: the state has {other._n_particles} flow particles, "
+                             f"this accumulation {self._n_particles}")
+        spans = [a._time_span if a._n_accumulations > 1 else a._time_last - a._time_first
+                 for a in (self, other)]
+        for (_, target), (_, source) in zip(self._slot_buffers(), other._slot_buffers()):
+            target[0] += source[0]
+        if self._reference is not None:
+            self._star += other._star
+        if self._v is not None:
+            mine, theirs = self._size_range, other._size_range
+            self._size_range = [min(mine[0], theirs[0]), max(mine[1], theirs[1]),
+                                min(mine[2], theirs[2]), max(mine[3], theirs[3])]
+        self._time_first = min(self._time_first, other._time_first)
+        self._time_last = max(self._time_last, other._time_last)
+        self._n_snapshots += other._n_snapshots
+        self._n_accumulations += other._n_accumulations
+        self._time_span = spans[0] + spans[1]
 
     # ---------------------------------------------------------------- results
     def fields(self, width: float) -> dict[str, np.ndarray]:
@@ -575,8 +645,10 @@ class CoarseGraining:
     def provenance(self) -> dict[str, Any]:
         """What the profiles were computed from (root attributes of the profiles file)."""
         p = self.params
-        interval = ((self._time_last - self._time_first) / (self._n_snapshots - 1)
-                    if self._n_snapshots > 1 else math.nan)
+        merged = self._n_accumulations > 1
+        window = self._time_span if merged else self._time_last - self._time_first
+        gaps = self._n_snapshots - max(self._n_accumulations, 1)
+        interval = window / gaps if gaps > 0 else math.nan
         out = {
             "coarse_graining_kernel": p.kernel,
             "coarse_graining_widths": np.asarray(p.widths),
@@ -590,9 +662,11 @@ class CoarseGraining:
             "time_first": self._time_first,
             "time_last": self._time_last,
             "snapshot_interval": interval,
-            "averaging_window": self._time_last - self._time_first,
+            "averaging_window": window,
             "kinetic_stress_definition": "<sum m v v W1>/A - <j><j>/<rho> (mean V at z)",
         }
+        if merged:
+            out["n_accumulations"] = self._n_accumulations
         if p.theta is not None:
             out["theta"] = p.theta
             out["theta_deg"] = math.degrees(p.theta)

@@ -150,8 +150,8 @@ class NonlocalCoefficients(CoefficientsMixin):
 
     Defaults: A and ℓ_b fitted to the velocity profiles of the shipped reference DEM dataset
     around the paper's anisotropic coefficients, ``chute calibrate
-    dem_reference/data/reference/*.h5 --nonlocal-around paper``: A = 0.485 ± 0.006,
-    ℓ_b = 0.35 ± 0.03 d (``docs/validation.md``). t₀ is not calibrated: steady flows and
+    dem_reference/data/reference/*.h5 --nonlocal-around paper``: A = 0.472 ± 0.005,
+    ℓ_b = 0.44 ± 0.03 d (``docs/validation.md``). t₀ is not calibrated: steady flows and
     h_stop do not depend on it.
 
     Parameters
@@ -184,8 +184,8 @@ class NonlocalCoefficients(CoefficientsMixin):
         n of (F8), >= 1: how sharply the reaction gives way as X grows.
     """
 
-    nonlocal_amplitude: float = 0.485
-    base_fluidity_length: float = 0.349
+    nonlocal_amplitude: float = 0.472
+    base_fluidity_length: float = 0.439
     fluidity_time: float = 1.0
     weakening_friction: float = 0.0
     weakening_inertial_number: float = 0.1

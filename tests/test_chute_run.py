@@ -33,6 +33,10 @@ from dem_reference.system import DEMSystem, SimulationBlowUpError
 
 SOFT = ContactParams(normal_stiffness=2e4, tangential_stiffness=2e4 * 2 / 7)
 
+# Most runs here stop long before the detector's first window on purpose (they test the
+# machinery); the warning that says so is tested in test_cli_errors.py.
+pytestmark = pytest.mark.filterwarnings("ignore::dem_reference.chute.NeverSteadyWarning")
+
 
 class PositionSum:
     """Trivial accumulator: sums positions and records snapshot times."""

@@ -27,13 +27,6 @@ from pathlib import Path
 import numpy as np
 
 
-def relative_l2(z, u, z_ref, u_ref) -> float:
-    """‖u − u_ref‖/‖u_ref‖ on the grid ``z_ref`` (u interpolated there, held beyond its end):
-    one DEM realization against another."""
-    on_grid = np.interp(z_ref, z, u, right=u[-1])
-    return float(np.sqrt(np.mean((on_grid - u_ref) ** 2)) / np.sqrt(np.mean(u_ref ** 2)))
-
-
 def ensemble_average(observations):
     """The FlowObservation of the mean of several realizations: u averaged on the first one's
     grid (up to the lowest surface among them), q, u_s and z_s averaged."""
@@ -60,7 +53,7 @@ def main(argv=None) -> int:
     from rheology.profiles import Profiles
     from solver.commands import stopping_observations, stored_nonlocal_fits
     from solver.compare import MODELS, compare
-    from solver.fluidity_calibration import FlowObservation, RunFit
+    from solver.fluidity_calibration import FlowObservation, RunFit, profile_error
 
     shipped = {path.name: path for path in reference_files()}
 
@@ -91,7 +84,7 @@ def main(argv=None) -> int:
         observations = [reference] + [observation(p)[0] for p in paths]
         flow = model_flows.get(name)
         for obs in observations + ([] if is_ensemble else [ensemble_average(observations)]):
-            spread = relative_l2(obs.z, obs.u, reference.z, reference.u) if obs is not reference else 0.0
+            spread = profile_error(obs.z, obs.u, reference.z, reference.u) if obs is not reference else 0.0
             line = f"{name:28s} {obs.label:16s} {obs.flow_rate:8.4g} {obs.surface_velocity:7.4g} {100 * spread:17.1f}%"
             if flow is not None:
                 fit = RunFit.of(flow, obs)

@@ -51,7 +51,7 @@ __all__ = ["FlowObservation", "StoppingObservation", "RunFit", "NonlocalCalibrat
            "calibrate_nonlocal", "predict_observation", "synthetic_observation", "StoppingLaw",
            "PAPER_STOPPING_LAW", "fit_stopping_law", "fit_key", "weakening_by_default",
            "SURFACE_VELOCITY_WEIGHT", "FLOW_RATE_WEIGHT",
-           "cooperativity_decay_by_default"]
+           "cooperativity_decay_by_default", "profile_error"]
 
 #: Fitted coefficients and their bounds.
 PARAMETERS = ("nonlocal_amplitude", "base_fluidity_length")
@@ -168,6 +168,15 @@ def _number_from_json(value):
     return math.nan if value is None else value
 
 
+def profile_error(z, u, z_ref, u_ref) -> float:
+    """Relative L2 difference ‖u − u_ref‖/‖u_ref‖ of two velocity profiles at the points
+    ``z_ref`` (u interpolated there and held at its last value above ``z[-1]``): a model's or
+    another DEM realization's profile against a DEM run's. Arrays of shape (n,) and (m,)."""
+    on_grid = np.interp(z_ref, z, u, right=u[-1])
+    norm = float(np.sqrt(np.mean(u_ref ** 2)))
+    return float(np.sqrt(np.mean((on_grid - u_ref) ** 2)) / norm)
+
+
 @dataclass(frozen=True, eq=False)
 class RunFit:
     """Model against one DEM run."""
@@ -197,10 +206,7 @@ class RunFit:
         the profile error ‖u_model − u_DEM‖/‖u_DEM‖ at the run's grid points (the model's u
         held at its surface value above its height), and the relative flow-rate and
         surface-velocity errors."""
-        z = observation.z
-        u_model = np.interp(z, profile.z, profile.u, right=profile.u[-1])
-        norm = float(np.sqrt(np.mean(observation.u ** 2)))
-        error = float(np.sqrt(np.mean((u_model - observation.u) ** 2)) / norm)
+        error = profile_error(profile.z, profile.u, observation.z, observation.u)
         q = profile.mass_flux
         return cls(observation.label, observation.theta_deg, profile.height, q, profile.surface_velocity,
                    error, q / observation.flow_rate - 1.0,

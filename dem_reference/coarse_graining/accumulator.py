@@ -597,7 +597,7 @@ class CoarseGraining:
         if other._n_snapshots == 0:
             raise ValueError("add_state: the state holds no snapshot")
         if self._n_snapshots == 0:
-            self.set_state(other.get_state())
+            self.set_state(state)
             return
         if other._n_particles != self._n_particles:
             raise ValueError(f"add_state: the state has {other._n_particles} flow particles, "

@@ -4,8 +4,8 @@ A ``DEMSystem`` with several work chunks runs them on as many threads with one o
 drivers, chosen by ``DEMSystem(driver=...)``; both give the bits of the serial reference
 driver :func:`dem_reference.kernels.run_steps` on the same chunks (tested):
 
-* ``"regions"`` (:data:`run_steps_regions`): that very function compiled with ``prange``
-  over the chunks, i.e. two parallel regions per step (force passes; integration);
+* ``"regions"`` (:data:`run_steps_regions`): that very function with its chunk loops run as
+  ``prange`` regions, i.e. two parallel regions per step (force passes; integration);
 * ``"persistent"`` (:func:`run_persistent`, the default with several threads): the threads
   stay in one parallel region from one list rebuild to the next and meet at spin barriers
   (:mod:`dem_reference.sync`). A parallel region costs ≈ 2 µs to start and join on these
@@ -143,7 +143,8 @@ def _threaded_driver(fn, name: str):
 
 
 #: :func:`dem_reference.kernels.run_steps` with the chunks on threads (two parallel regions per step).
-run_steps_regions = njit(cache=True, parallel=True)(_threaded_driver(kernels.run_steps, "run_steps_regions"))
+#: The regions are the parallel functions it calls; the driver itself is compiled serially.
+run_steps_regions = njit(cache=True)(_threaded_driver(kernels.run_steps, "run_steps_regions"))
 
 # What chunk_steps reports: the run stopped (last step), the lists must be rebuilt before
 # the next step, the threads did not all start (nothing was done), the run stopped for an

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shlex
 import sys
 
 from rheology.atomic import check_input_file, check_output_directory
@@ -173,7 +174,7 @@ def run_solve(args: argparse.Namespace) -> int:
 
 def _register_compare(subparsers) -> None:
     """Add ``chute compare``: DEM profiles beside the continuum models."""
-    from .compare import COEFFICIENT_CHOICES
+    from .compare import COEFFICIENT_CHOICES, MODELS
 
     parser = subparsers.add_parser(
         "compare",
@@ -211,6 +212,9 @@ def _register_compare(subparsers) -> None:
                              "default: when there are stopping heights")
     _add_conduction_argument(parser)
     _add_summary_weight_arguments(parser)
+    parser.add_argument("--models", nargs="+", choices=[m.name for m in MODELS], default=None, metavar="MODEL",
+                        help="the continuum models to compare, of " + ", ".join(m.name for m in MODELS)
+                             + " (default: all; without non-local nothing is fitted beyond the local models)")
     parser.set_defaults(handler=run_compare)
 
 
@@ -275,11 +279,12 @@ def stored_nonlocal_fits() -> dict:
 
 def run_compare(args: argparse.Namespace) -> int:
     """Handler of ``chute compare``."""
-    from .compare import compare, write_report
+    from .compare import MODELS, compare, write_report
     from .fluidity_calibration import FLOW_RATE_WEIGHT, SURFACE_VELOCITY_WEIGHT
 
     files = [str(check_input_file(path, "profiles file")) for path in args.profiles]
     weights = _summary_weights(args)
+    models = MODELS if args.models is None else tuple(m for m in MODELS if m.name in args.models)
     check_output_directory(args.output, "--output")
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     if not files:
@@ -302,7 +307,8 @@ def run_compare(args: argparse.Namespace) -> int:
     comparison = compare(files, width=args.width, coefficients=args.coefficients,
                          n_elements=args.elements, stopping=stopping, stored_fits=stored,
                          before_nonlocal_fit=before_nonlocal_fit, weakening=args.weakening,
-                         cooperativity_decay=args.cooperativity_decay, conduction=args.conduction, **weights)
+                         cooperativity_decay=args.cooperativity_decay, conduction=args.conduction,
+                         models=models, **weights)
     if comparison.calibration is not None:
         print(comparison.calibration.format_table())
         print()
@@ -320,6 +326,8 @@ def run_compare(args: argparse.Namespace) -> int:
             options += [f"--{name.replace('_', '-')}", f"{value:g}"]
     if args.width != 1.0:
         options += ["--width", f"{args.width:g}"]
+    if args.models is not None:
+        options += ["--models", *(shlex.quote(m.name) for m in models)]
     written = write_report(comparison, args.output,
                            command=" ".join(["chute compare", *args.profiles, *options]))
     print(f"report: {written[0]} ({len(written) - 1} more files in {args.output})")

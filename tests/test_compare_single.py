@@ -72,6 +72,27 @@ def test_chute_compare_on_one_file(one_run, tmp_path, capsys):
     assert data["calibration"] is None and len(data["inclinations"]) == 1
 
 
+def test_chute_compare_models_option_compares_only_those(one_run, tmp_path, capsys):
+    path, _ = one_run
+    out = tmp_path / "out"
+    assert main(["compare", str(path), "--output", str(out), "--elements", str(N_ELEMENTS),
+                 "--models", "mu(I)"]) == 0
+    capsys.readouterr()
+    data = json.loads((out / "comparison.json").read_text())
+    (item,) = data["inclinations"]
+    assert list(item["models"]) == ["mu(I) (paper)"]
+    assert "--models 'mu(I)'" in (out / "report.md").read_text()  # the command, shell-quoted
+
+
+def test_unknown_model_is_refused_in_one_line(one_run, tmp_path, capsys):
+    path, _ = one_run
+    with pytest.raises(SystemExit) as exit_:
+        main(["compare", str(path), "--output", str(tmp_path / "unused"), "--models", "bagnold"])
+    assert exit_.value.code == 2
+    assert "invalid choice: 'bagnold'" in capsys.readouterr().err
+    assert not (tmp_path / "unused").exists()
+
+
 def test_calibrated_coefficients_on_one_run_are_refused_in_one_line(one_run, capsys, tmp_path):
     path, _ = one_run
     out = tmp_path / "unused"

@@ -390,6 +390,11 @@ def _register_calibrate(subparsers) -> None:
                              "default: when stopping heights are fitted (--stopping, --stopping-weight > 0)")
     _add_conduction_argument(parser)
     _add_summary_weight_arguments(parser)
+    parser.add_argument("--nonlocal-start", default=None, metavar="FILE",
+                        help="start the non-local fit from the fit in FILE (a calibration.json of chute "
+                             "calibrate, or the shipped nonlocal_calibration.json): its non-local "
+                             "coefficients and, when the friction law is fitted, its friction law "
+                             "(default: A = 0.9, l_b = 1 d and the bulk friction law)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.set_defaults(handler=run_calibrate)
 
@@ -404,11 +409,23 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
     from .density import LinearVolumeFraction
     from .fluidity_calibration import (STOPPING_WEIGHT, FlowObservation, calibrate_nonlocal,
-                                       cooperativity_decay_by_default, fit_key, weakening_by_default)
+                                       cooperativity_decay_by_default, fit_key, fit_start, weakening_by_default)
 
     paths = [str(check_input_file(path, "profiles file")) for path in args.profiles]
     weights = _summary_weights(args)
     check_output_directory(args.output, "--output")
+    start = None
+    if args.nonlocal_start is not None:
+        start_path = check_input_file(args.nonlocal_start, "--nonlocal-start")
+        try:
+            start = json.loads(open(start_path, encoding="utf-8").read())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"--nonlocal-start {start_path}: not JSON ({error})") from None
+        if args.local_only:
+            raise ValueError("--nonlocal-start starts the non-local fit, which --local-only leaves out")
+        # checked before the fits: a fit, around the model chute calibrate fits
+        fit_start(start, AnisotropicRheology(),
+                  fit_friction=not (args.nonlocal_around == "paper" or args.fixed_friction))
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     selection = BulkSelection(base_margin=args.base_margin, surface_margin=args.surface_margin,
                               inertial_tolerance=args.tolerance)
@@ -431,9 +448,13 @@ def run_calibrate(args: argparse.Namespace) -> int:
         # what is fitted: the keywords of both calibrate_nonlocal and fit_key
         options = {"stopping_weight": weight, "fit_friction": fit_friction, "fit_weakening": weakening,
                    "fit_cooperativity_decay": decay, "fit_conduction": args.conduction, **weights}
+        if start is not None:
+            options["initial"], local = fit_start(start, local, fit_friction)
         fit = calibrate_nonlocal(observations, local, closure, stopping, **options)
         print(fit.format_table())
         payload["nonlocal"] = {"key": fit_key(observations, local, closure, stopping, **options), **fit.to_dict()}
+        if start is not None:
+            payload["nonlocal"]["initial"] = options["initial"].to_dict()
     os.makedirs(args.output, exist_ok=True)
     path = os.path.join(args.output, "calibration.json")
     atomic_write_text(path, json.dumps(payload, indent=2, default=float))

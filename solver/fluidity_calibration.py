@@ -51,7 +51,7 @@ __all__ = ["FlowObservation", "StoppingObservation", "RunFit", "NonlocalCalibrat
            "calibrate_nonlocal", "predict_observation", "synthetic_observation", "StoppingLaw",
            "PAPER_STOPPING_LAW", "fit_stopping_law", "fit_key", "weakening_by_default",
            "SURFACE_VELOCITY_WEIGHT", "FLOW_RATE_WEIGHT",
-           "cooperativity_decay_by_default", "profile_error"]
+           "cooperativity_decay_by_default", "profile_error", "fit_start"]
 
 #: Fitted coefficients and their bounds.
 PARAMETERS = ("nonlocal_amplitude", "base_fluidity_length")
@@ -387,6 +387,45 @@ def _with_friction(local, names, values):
     return dataclasses.replace(local, coefficients=coefficients)
 
 
+def fit_start(stored: dict, local, fit_friction: bool) -> tuple[NonlocalCoefficients, Any]:
+    """The start of a fit taken from an earlier one: (initial coefficients, local model).
+
+    Parameters
+    ----------
+    stored : dict
+        A fit as :meth:`NonlocalCalibration.to_dict` writes it (the ``nonlocal`` section of
+        ``chute calibrate``'s calibration.json, or the whole dict holding that section).
+    local : rheology.Rheology
+        The local model the new fit is given.
+    fit_friction : bool
+        Whether the new fit fits the friction law: then it starts from the stored fit's
+        friction coefficients (``local``'s other coefficients are kept), else ``local`` is
+        returned as it is.
+
+    Raises
+    ------
+    ValueError
+        If ``stored`` holds no non-local fit, or one around another kind of local model.
+    """
+    if isinstance(stored, dict) and isinstance(stored.get("nonlocal"), dict):
+        stored = stored["nonlocal"]
+    if not (isinstance(stored, dict) and isinstance(stored.get("coefficients"), dict)):
+        raise ValueError("fit_start: no non-local fit (a dict with 'coefficients', or a 'nonlocal' section "
+                         "holding one)")
+    initial = NonlocalCoefficients.from_dict(dict(stored["coefficients"]))
+    if not fit_friction:
+        return initial, local
+    if stored.get("local") != local.name:
+        raise ValueError(f"fit_start: the fit was made around the {stored.get('local')!r} model, "
+                         f"not {local.name!r}")
+    names = _friction_names(local)
+    stored_local = stored.get("local_coefficients", {})
+    missing = [n for n in names if n not in stored_local]
+    if missing:
+        raise ValueError(f"fit_start: the fit's local_coefficients lack {missing}")
+    return initial, _with_friction(local, names, [float(stored_local[n]) for n in names])
+
+
 def calibrate_nonlocal(observations: Sequence[FlowObservation], local, closure,
                        stopping: Iterable[StoppingObservation] = (), *,
                        initial: NonlocalCoefficients | None = None,
@@ -644,10 +683,11 @@ def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: S
             fit_weakening: bool = False, fit_cooperativity_decay: bool = False,
             fit_conduction: bool = False,
             surface_velocity_weight: float = SURFACE_VELOCITY_WEIGHT,
-            flow_rate_weight: float = FLOW_RATE_WEIGHT) -> str:
+            flow_rate_weight: float = FLOW_RATE_WEIGHT,
+            initial: NonlocalCoefficients | None = None) -> str:
     """A digest of everything :func:`calibrate_nonlocal` depends on (the runs' data, the local
-    model, the closure, the stopping heights, what is fitted), to recognise a stored fit of the
-    same problem."""
+    model, the closure, the stopping heights, what is fitted, a start other than the default),
+    to recognise a stored fit of the same problem."""
     import hashlib
     import json
 
@@ -668,6 +708,7 @@ def fit_key(observations: Sequence[FlowObservation], local, closure, stopping: S
                               **({"fit_conduction": list(CONDUCTION_PARAMETERS)} if fit_conduction else {}),
                               **({"surface_velocity_weight": float(surface_velocity_weight)}
                                  if surface_velocity_weight > 0 else {}),
-                              **({"flow_rate_weight": float(flow_rate_weight)} if flow_rate_weight > 0 else {})},
+                              **({"flow_rate_weight": float(flow_rate_weight)} if flow_rate_weight > 0 else {}),
+                              **({"initial": _key_digits(initial.to_dict())} if initial is not None else {})},
                              sort_keys=True).encode())
     return digest.hexdigest()

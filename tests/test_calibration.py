@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -9,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from rheology import AnisotropicCoefficients, AnisotropicRheology, MuICoefficients, MuIRheology
+from rheology import AnisotropicCoefficients, AnisotropicRheology, MuICoefficients, MuIRheology, NonlocalCoefficients
 from rheology.calibration import (
     PAPER_ANISOTROPIC,
     BulkSelection,
@@ -284,6 +285,84 @@ def test_chute_calibrate_fits_the_friction_law_with_the_nonlocal_coefficients_un
     assert [fit_friction for fit_friction, _ in asked] == [True, False, False]
     bulk = calibrate(paths).anisotropic
     assert asked[0][1] == bulk and asked[1][1] == bulk and asked[2][1] == PAPER_ANISOTROPIC
+
+
+def test_chute_calibrate_starts_the_nonlocal_fit_from_an_earlier_one(tmp_path, capsys, monkeypatch):
+    import solver.fluidity_calibration as fluidity_calibration
+    from rheology import NonlocalCoefficients
+    from solver.cli import main
+
+    paths = _written_profiles(tmp_path)
+    asked = []
+
+    class Fit:
+        def format_table(self):
+            return "fit"
+
+        def to_dict(self):
+            return {}
+
+    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
+        asked.append((options.get("initial"), local.coefficients))
+        return Fit()
+
+    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    earlier = NonlocalCoefficients(nonlocal_amplitude=2.5, base_fluidity_length=0.3, conduction_strength=0.05)
+    friction = {"theta1_star_deg": 21.0, "theta2_star_deg": 39.0, "I0_star": 0.55}
+    start_file = tmp_path / "earlier.json"
+    bulk = calibrate(paths).anisotropic
+    start_file.write_text(json.dumps({"nonlocal": {"coefficients": earlier.to_dict(), "local": "anisotropic",
+                                                   "local_coefficients": {**bulk.to_dict(), **friction}}}))
+    outputs = []
+    for k, flags in enumerate(([], ["--nonlocal-start", str(start_file)],
+                               ["--nonlocal-start", str(start_file), "--fixed-friction"])):
+        outputs.append(tmp_path / f"out{k}")
+        assert main(["calibrate", *paths, "--output", str(outputs[-1]), "--no-figures", *flags]) == 0
+    capsys.readouterr()
+    (default, _), (started, started_local), (fixed, fixed_local) = asked
+    assert default is None and started == earlier and fixed == earlier
+    # the friction law starts from the earlier fit's where it is fitted; the normal-stress
+    # coefficients stay those of this bulk calibration
+    assert started_local == dataclasses.replace(bulk, **friction) and fixed_local == bulk
+    stored = [json.loads((out / "calibration.json").read_text())["nonlocal"] for out in outputs]
+    assert "initial" not in stored[0] and stored[1]["initial"] == earlier.to_dict()
+    assert len({s["key"] for s in stored}) == 3  # another start, another fit
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{not json", "not JSON"),
+    ('{"anisotropic": {}}', "no non-local fit"),
+    ('{"nonlocal": {"coefficients": {"nonlocal_amplitude": -1}}}', "missing key"),
+    ('{"nonlocal": {"coefficients": ' + json.dumps(NonlocalCoefficients().to_dict())
+     + ', "local": "mu-i", "local_coefficients": {}}}', "around the 'mu-i' model"),
+])
+def test_chute_calibrate_refuses_a_bad_start_before_fitting(tmp_path, capsys, monkeypatch, content, message):
+    import rheology.calibration
+    from solver.cli import main
+
+    paths = _written_profiles(tmp_path)
+    bad = tmp_path / "start.json"
+    bad.write_text(content)
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted before the start was checked")
+
+    monkeypatch.setattr(rheology.calibration, "calibrate", no_fit)
+    assert main(["calibrate", *paths, "--output", str(tmp_path / "out"), "--nonlocal-start", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_chute_calibrate_refuses_a_start_without_a_nonlocal_fit(tmp_path, capsys):
+    from solver.cli import main
+
+    paths = _written_profiles(tmp_path)
+    start = tmp_path / "start.json"
+    start.write_text(json.dumps({"nonlocal": {"coefficients": NonlocalCoefficients().to_dict()}}))
+    assert main(["calibrate", *paths, "--output", str(tmp_path / "out"), "--local-only",
+                 "--nonlocal-start", str(start)]) == 2
+    assert "--local-only leaves out" in capsys.readouterr().err
 
 
 def test_chute_calibrate_fits_weakening_and_decay_when_it_fits_stopping_heights_unless_told(tmp_path, capsys,

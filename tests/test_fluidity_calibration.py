@@ -13,6 +13,7 @@ from solver.fluidity_calibration import (
     NonlocalCalibration,
     StoppingObservation,
     calibrate_nonlocal,
+    fit_start,
     fit_stopping_law,
     synthetic_observation,
 )
@@ -68,6 +69,12 @@ def test_joint_fit_recovers_the_friction_law_and_the_nonlocal_coefficients():
     assert again.model.local == fit.model.local and again.coefficients == fit.coefficients
     with pytest.raises(ValueError, match="other local coefficients"):
         NonlocalCalibration.from_dict(fit.to_dict(), true_local)
+    # ... and the start of another fit from this one (chute calibrate --nonlocal-start)
+    initial, local = fit_start({"nonlocal": fit.to_dict()}, start, fit_friction=True)
+    assert initial == fit.coefficients and local == fit.model.local
+    assert fit_start(fit.to_dict(), start, fit_friction=False) == (fit.coefficients, start)
+    with pytest.raises(ValueError, match="around the 'mu-i' model, not 'anisotropic'"):
+        fit_start(fit.to_dict(), LOCAL, fit_friction=True)
 
 
 def test_calibration_refuses_bad_input():
@@ -112,6 +119,7 @@ def test_a_stored_fit_is_found_again_after_last_bit_differences_only():
     assert fit_key(runs[:1], LOCAL, CLOSURE, []) != key
     assert fit_key(runs, LOCAL, CLOSURE, [StoppingObservation(24.0, 3.0, 0.2)]) != key
     assert fit_key(runs, LOCAL, CLOSURE, [], stopping_weight=2.0) != key
+    assert fit_key(runs, LOCAL, CLOSURE, [], initial=TRUE) != key  # another start
 
 
 def test_a_run_the_fitted_model_cannot_solve_is_reported_not_raised(monkeypatch):

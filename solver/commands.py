@@ -418,8 +418,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.nonlocal_start is not None:
         start_path = check_input_file(args.nonlocal_start, "--nonlocal-start")
         try:
-            start = json.loads(open(start_path, encoding="utf-8").read())
-        except json.JSONDecodeError as error:
+            with open(start_path, encoding="utf-8") as stream:
+                start = json.load(stream)
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise ValueError(f"--nonlocal-start {start_path}: not JSON ({error})") from None
         if args.local_only:
             raise ValueError("--nonlocal-start starts the non-local fit, which --local-only leaves out")

@@ -243,6 +243,28 @@ def _written_profiles(tmp_path) -> list[str]:
     return paths
 
 
+def _record_nonlocal_fits(monkeypatch, record) -> list:
+    """Replace ``calibrate_nonlocal`` by a stub that appends ``record(local, options)`` of each
+    call to the returned list and returns what ``chute calibrate`` uses of a fit."""
+    import solver.fluidity_calibration as fluidity_calibration
+
+    asked = []
+
+    class Fit:
+        def format_table(self):
+            return "fit"
+
+        def to_dict(self):
+            return {}
+
+    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
+        asked.append(record(local, options))
+        return Fit()
+
+    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    return asked
+
+
 def test_chute_calibrate_command(tmp_path, capsys):
     from solver.cli import main
 
@@ -261,24 +283,11 @@ def test_chute_calibrate_command(tmp_path, capsys):
 
 def test_chute_calibrate_fits_the_friction_law_with_the_nonlocal_coefficients_unless_told(tmp_path, capsys,
                                                                                          monkeypatch):
-    import solver.fluidity_calibration as fluidity_calibration
     from solver.cli import main
 
     paths = _written_profiles(tmp_path)
-    asked = []
-
-    class Fit:  # what the command uses of a NonlocalCalibration
-        def format_table(self):
-            return "fit"
-
-        def to_dict(self):
-            return {}
-
-    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
-        asked.append((options["fit_friction"], local.coefficients))
-        return Fit()
-
-    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    asked = _record_nonlocal_fits(monkeypatch,
+                                  lambda local, options: (options["fit_friction"], local.coefficients))
     for flags in ([], ["--fixed-friction"], ["--nonlocal-around", "paper"]):
         assert main(["calibrate", *paths, "--output", str(tmp_path / "out"), "--no-figures", *flags]) == 0
     capsys.readouterr()
@@ -288,25 +297,11 @@ def test_chute_calibrate_fits_the_friction_law_with_the_nonlocal_coefficients_un
 
 
 def test_chute_calibrate_starts_the_nonlocal_fit_from_an_earlier_one(tmp_path, capsys, monkeypatch):
-    import solver.fluidity_calibration as fluidity_calibration
-    from rheology import NonlocalCoefficients
     from solver.cli import main
 
     paths = _written_profiles(tmp_path)
-    asked = []
-
-    class Fit:
-        def format_table(self):
-            return "fit"
-
-        def to_dict(self):
-            return {}
-
-    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
-        asked.append((options.get("initial"), local.coefficients))
-        return Fit()
-
-    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    asked = _record_nonlocal_fits(monkeypatch,
+                                  lambda local, options: (options.get("initial"), local.coefficients))
     earlier = NonlocalCoefficients(nonlocal_amplitude=2.5, base_fluidity_length=0.3, conduction_strength=0.05)
     friction = {"theta1_star_deg": 21.0, "theta2_star_deg": 39.0, "I0_star": 0.55}
     start_file = tmp_path / "earlier.json"
@@ -375,20 +370,8 @@ def test_chute_calibrate_fits_weakening_and_decay_when_it_fits_stopping_heights_
     if not stopping_file.is_file():
         pytest.skip("the shipped stopping heights are absent")
     paths = _written_profiles(tmp_path)
-    asked = []
-
-    class Fit:
-        def format_table(self):
-            return "fit"
-
-        def to_dict(self):
-            return {}
-
-    def fake_calibrate_nonlocal(observations, local, closure, stopping, **options):
-        asked.append((options["fit_weakening"], options["fit_cooperativity_decay"], options["fit_conduction"]))
-        return Fit()
-
-    monkeypatch.setattr(fluidity_calibration, "calibrate_nonlocal", fake_calibrate_nonlocal)
+    asked = _record_nonlocal_fits(monkeypatch, lambda local, options: (
+        options["fit_weakening"], options["fit_cooperativity_decay"], options["fit_conduction"]))
     stopping = ["--stopping", str(stopping_file)]
     # (weakening, cooperativity decay, conduction) fitted: conduction only when asked for
     cases = {(): (False, False, False), ("--weakening",): (True, False, False),

@@ -414,6 +414,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     paths = [str(check_input_file(path, "profiles file")) for path in args.profiles]
     weights = _summary_weights(args)
     check_output_directory(args.output, "--output")
+    around_paper = args.nonlocal_around == "paper"
+    fit_friction = not (around_paper or args.fixed_friction)
     start = None
     if args.nonlocal_start is not None:
         start_path = check_input_file(args.nonlocal_start, "--nonlocal-start")
@@ -425,8 +427,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         if args.local_only:
             raise ValueError("--nonlocal-start starts the non-local fit, which --local-only leaves out")
         # checked before the fits: a fit, around the model chute calibrate fits
-        fit_start(start, AnisotropicRheology(),
-                  fit_friction=not (args.nonlocal_around == "paper" or args.fixed_friction))
+        fit_start(start, AnisotropicRheology(), fit_friction)
     stopping = [] if args.stopping is None else stopping_observations(check_input_file(args.stopping, "--stopping"))
     selection = BulkSelection(base_margin=args.base_margin, surface_margin=args.surface_margin,
                               inertial_tolerance=args.tolerance)
@@ -438,9 +439,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if not args.local_only:
         closure = LinearVolumeFraction.from_fit(result.density)
         observations = [FlowObservation.from_profiles(p, args.width, label) for p, label in loaded]
-        around_paper = args.nonlocal_around == "paper"
         local = AnisotropicRheology(PAPER_ANISOTROPIC if around_paper else result.anisotropic)
-        fit_friction = not (around_paper or args.fixed_friction)
         print("\nfitting the non-local fluidity (one steady solve per run and trial)...", flush=True)
         weight = STOPPING_WEIGHT if args.stopping_weight is None else args.stopping_weight
         weakening = weakening_by_default(stopping, weight) if args.weakening is None else args.weakening
